@@ -1,0 +1,45 @@
+"""Reads NGSIM files and prepares CS-LSTM-protocol samples into a cache folder.
+
+    python -m experiments.prepare_ngsim --data-dir ~/ngsim --out cache/ngsim
+
+prints a summary (rows read and dropped, datasets, vehicles, samples per split, mean
+neighbours, padding fraction, seconds) and writes it to CACHE_DIR/summary.json. Running it
+again reuses the cache while the inputs and options are unchanged.
+"""
+
+import argparse
+import json
+import sys
+
+from gisnet_jax.cli import run_cli
+from gisnet_jax.data.cache import prepare
+from gisnet_jax.data.protocol import ProtocolOptions
+
+
+def add_protocol_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--neighbours-all-splits", action="store_true",
+                   help="take neighbours from all vehicles of a dataset (the reference drops neighbours whose "
+                        "vehicle id is in another split)")
+    p.add_argument("--keep-us101-lanes", action="store_true",
+                   help="keep US-101 lane ids >= 6 apart (the reference merges them into lane 6)")
+    p.add_argument("--strict", action="store_true",
+                   help="treat anomalies (duplicate rows, repeated vehicle-frame keys, track gaps) as errors")
+
+
+def protocol_options(a) -> ProtocolOptions:
+    return ProtocolOptions(neighbours_all_splits=a.neighbours_all_splits, merge_us101_lanes=not a.keep_us101_lanes)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data-dir", required=True, help="an NGSIM file or a folder of them (raw .txt, CSV, .gz, .zip)")
+    p.add_argument("--out", required=True, help="cache folder")
+    p.add_argument("--batch-size", type=int, default=128, help="batch size used for the padding figure")
+    add_protocol_flags(p)
+    a = p.parse_args(argv)
+    _, manifest = prepare(a.data_dir, a.out, protocol_options(a), strict=a.strict, batch_size=a.batch_size)
+    print(json.dumps(manifest["summary"], indent=2))
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

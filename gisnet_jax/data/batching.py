@@ -1,0 +1,139 @@
+"""Fixed-shape padded batches for jit.
+
+A batch holds ``batch_size`` scene slots and a budget of ``nbr_budget`` neighbour slots
+shared by the scenes of the batch (the flat set of neighbours that the encoder runs over).
+Batches are packed greedily in the (seeded) sample order: a batch closes when it has
+``batch_size`` scenes or when the next scene's neighbours would overflow the budget, so no
+sample is ever dropped and shapes never change. The budget is set once from the neighbour
+count distribution (mean + 4 standard deviations of a batch's total), so padding stays
+small; padding slots belong to a dummy scene with index ``batch_size``, like jraph's
+``pad_with_graphs``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Iterator, NamedTuple
+
+import numpy as np
+
+from gisnet_jax.data.protocol import N_CELLS, STEP, T_FUT, T_HIST, Prepared
+
+__all__ = ["Batch", "BatchSpec", "nbr_budget", "plan_batches", "make_batch", "iterate_batches", "padding_fraction"]
+
+HIST_OFFSETS = np.arange(-(T_HIST - 1) * STEP, 1, STEP)  # -30 .. 0
+FUT_OFFSETS = np.arange(STEP, T_FUT * STEP + 1, STEP)  # 2 .. 50
+
+
+class Batch(NamedTuple):
+    """One padded batch; positions in feet relative to each target's position at t."""
+
+    hist: np.ndarray  # float32 [B, 16, 2] target history (x lateral, y longitudinal)
+    fut: np.ndarray  # float32 [B, 25, 2] target future
+    fut_mask: np.ndarray  # bool [B, 25] valid future steps
+    sample_mask: np.ndarray  # bool [B] real scenes
+    nbr_hist: np.ndarray  # float32 [N, 16, 2] neighbour histories
+    nbr_cell: np.ndarray  # int32 [N] grid cell 0..38 (13 * column + row)
+    nbr_scene: np.ndarray  # int32 [N] scene slot of each neighbour; B for padding
+    nbr_mask: np.ndarray  # bool [N] real neighbours
+    sample_index: np.ndarray  # int32 [B] index into the prepared samples; -1 for padding
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchSpec:
+    batch_size: int
+    nbr_budget: int
+
+
+def nbr_budget(counts: np.ndarray, batch_size: int, multiple: int = 8) -> int:
+    """Neighbour slots per batch: mean + 4 sigma of a batch's total, at least one full grid."""
+    if len(counts) == 0:
+        return max(N_CELLS, multiple)
+    mean, std = float(np.mean(counts)), float(np.std(counts))
+    need = batch_size * mean + 4.0 * math.sqrt(batch_size) * std
+    need = max(need, float(N_CELLS))
+    return int(math.ceil(need / multiple) * multiple)
+
+
+def plan_batches(counts: np.ndarray, order: np.ndarray, spec: BatchSpec) -> list[np.ndarray]:
+    """Splits `order` (sample indices) into consecutive batches within the spec's budgets."""
+    c = counts[order]
+    if len(c) and c.max() > spec.nbr_budget:
+        raise ValueError(f"a sample has {int(c.max())} neighbours, more than the budget {spec.nbr_budget}")
+    cs = np.r_[0, np.cumsum(c)]
+    out, i, n = [], 0, len(order)
+    while i < n:
+        j = int(np.searchsorted(cs, cs[i] + spec.nbr_budget, side="right")) - 1
+        j = min(j, i + spec.batch_size, n)
+        out.append(order[i:j])
+        i = j
+    return out
+
+
+def padding_fraction(counts: np.ndarray, plan: list[np.ndarray], spec: BatchSpec) -> float:
+    """Share of neighbour slots that hold padding over the batches of `plan`."""
+    if not plan:
+        return 0.0
+    real = sum(int(counts[b].sum()) for b in plan)
+    return 1.0 - real / (len(plan) * spec.nbr_budget)
+
+
+def make_batch(prep: Prepared, idx: np.ndarray, spec: BatchSpec) -> Batch:
+    """Gathers the samples `idx` (at most batch_size of them) into one padded batch."""
+    B, N = spec.batch_size, spec.nbr_budget
+    k = len(idx)
+    rows = prep.s_row[idx].astype(np.int64)
+    rx, ry = prep.x[rows], prep.y[rows]
+    hr = rows[:, None] + HIST_OFFSETS
+    hist = np.zeros((B, T_HIST, 2), np.float32)
+    hist[:k, :, 0] = prep.x[hr] - rx[:, None]
+    hist[:k, :, 1] = prep.y[hr] - ry[:, None]
+    valid = np.arange(T_FUT)[None, :] < prep.s_nfut[idx][:, None]
+    fr = np.where(valid, rows[:, None] + FUT_OFFSETS, rows[:, None])
+    fut = np.zeros((B, T_FUT, 2), np.float32)
+    fut[:k, :, 0] = np.where(valid, prep.x[fr] - rx[:, None], 0.0)
+    fut[:k, :, 1] = np.where(valid, prep.y[fr] - ry[:, None], 0.0)
+    fut_mask = np.zeros((B, T_FUT), bool)
+    fut_mask[:k] = valid
+    sample_mask = np.zeros(B, bool)
+    sample_mask[:k] = True
+    a, b = prep.nbr_ptr[idx], prep.nbr_ptr[idx + 1]
+    cnt = b - a
+    m = int(cnt.sum())
+    if m > N:
+        raise ValueError(f"batch has {m} neighbours, more than the budget {N}")
+    flat = np.arange(m) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(a, cnt)
+    scene = np.repeat(np.arange(k), cnt)
+    nr = prep.nbr_row[flat].astype(np.int64)[:, None] + HIST_OFFSETS
+    nbr_hist = np.zeros((N, T_HIST, 2), np.float32)
+    nbr_hist[:m, :, 0] = prep.x[nr] - rx[scene][:, None]
+    nbr_hist[:m, :, 1] = prep.y[nr] - ry[scene][:, None]
+    nbr_cell = np.zeros(N, np.int32)
+    nbr_cell[:m] = prep.nbr_cell[flat]
+    nbr_scene = np.full(N, B, np.int32)
+    nbr_scene[:m] = scene
+    nbr_mask = np.zeros(N, bool)
+    nbr_mask[:m] = True
+    sample_index = np.full(B, -1, np.int32)
+    sample_index[:k] = idx
+    return Batch(hist, fut, fut_mask, sample_mask, nbr_hist, nbr_cell, nbr_scene, nbr_mask, sample_index)
+
+
+def epoch_order(indices: np.ndarray, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    if not shuffle:
+        return np.asarray(indices)
+    return np.asarray(indices)[np.random.default_rng([seed, epoch]).permutation(len(indices))]
+
+
+def iterate_batches(prep: Prepared, indices: np.ndarray, spec: BatchSpec, *, seed: int = 0, epoch: int = 0,
+                    shuffle: bool = True, start: int = 0, progress: bool = False, desc: str = "") -> Iterator[Batch]:
+    """Yields the batches of one epoch, from batch number `start` on (to resume mid-epoch)."""
+    plan = plan_batches(prep.nbr_counts(), epoch_order(indices, seed, epoch, shuffle), spec)
+    it = range(start, len(plan))
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(it, desc=desc, total=len(plan), initial=start, unit="batch", leave=False)
+    for i in it:
+        yield make_batch(prep, plan[i], spec)

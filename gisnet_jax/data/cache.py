@@ -1,0 +1,126 @@
+"""Prepared-data cache: compact numpy arrays and a manifest, written atomically.
+
+Layout of a cache folder::
+
+    manifest.json        format version, source files (path, size, mtime), options, summary
+    data-<key>/*.npy     the arrays of `Prepared`
+    summary.json         the summary printed by prepare_ngsim
+
+The manifest is written last (temporary name, then rename) and names the data folder it
+trusts, so an interrupted run never leaves a cache that a later run would use.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gisnet_jax.data.batching import BatchSpec, epoch_order, nbr_budget, padding_fraction, plan_batches
+from gisnet_jax.data.errors import write_atomic_text
+from gisnet_jax.data.protocol import SPLITS, Prepared, ProtocolOptions, build_samples
+from gisnet_jax.data.reader import find_data_files, read_ngsim
+
+__all__ = ["FORMAT_VERSION", "prepare", "load_prepared", "source_fingerprint"]
+
+FORMAT_VERSION = 1
+
+
+def source_fingerprint(data_path: str | Path) -> list[dict]:
+    files = find_data_files(data_path)
+    out = []
+    for f in files:
+        st = f.stat()
+        out.append({"path": str(f.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns})
+    return out
+
+
+def _key(sources, options: ProtocolOptions, strict: bool) -> str:
+    blob = json.dumps({"v": FORMAT_VERSION, "sources": sources, "options": options.to_dict(), "strict": strict},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def load_prepared(cache_dir: str | Path) -> tuple[Prepared, dict]:
+    cache_dir = Path(cache_dir)
+    manifest = json.loads((cache_dir / "manifest.json").read_text())
+    folder = cache_dir / manifest["data"]
+    arrays = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in Prepared.ARRAYS}
+    return Prepared(**arrays), manifest
+
+
+def _summary(prep: Prepared, datasets, report, seconds: float, batch_size: int) -> dict:
+    counts = prep.nbr_counts()
+    spec = BatchSpec(batch_size, nbr_budget(counts, batch_size))
+    train = prep.split_indices("train")
+    plan = plan_batches(counts, epoch_order(train, 0, 0, True), spec)
+    return {
+        "rows_read": int(report.rows_read),
+        "rows_dropped": {k: int(v) for k, v in sorted(report.rows_dropped.items())},
+        "datasets": {str(d.id): {"location": d.location, "period": d.period, "source": Path(d.source).name,
+                                 "rows": int(d.rows)} for d in datasets},
+        "vehicles": int(sum(len(np.unique(d.vid)) for d in datasets)),
+        "samples": {s: int((prep.s_split == i).sum()) for i, s in enumerate(SPLITS)},
+        "mean_neighbours": round(float(counts.mean()) if len(counts) else 0.0, 3),
+        "batch_size": batch_size,
+        "nbr_budget": spec.nbr_budget,
+        "padding_fraction": round(padding_fraction(counts, plan, spec), 4),
+        "notes": list(report.notes),
+        "seconds": round(seconds, 2),
+    }
+
+
+def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptions = ProtocolOptions(),
+            strict: bool = False, batch_size: int = 128, log=print) -> tuple[Prepared, dict]:
+    """Reads and prepares `data_path` into `cache_dir`, or reuses the cache when nothing changed.
+
+    Returns the prepared arrays (memory-mapped) and the manifest, whose ``summary`` holds
+    rows read and dropped, datasets, vehicles, samples per split, mean neighbours, padding
+    fraction and seconds.
+    """
+    t0 = time.perf_counter()
+    cache_dir = Path(cache_dir)
+    sources = source_fingerprint(data_path)
+    key = _key(sources, options, strict)
+    mpath = cache_dir / "manifest.json"
+    if mpath.exists():
+        try:
+            manifest = json.loads(mpath.read_text())
+            if manifest.get("key") == key and (cache_dir / manifest["data"]).is_dir():
+                log(f"reusing prepared data in {cache_dir} (sources and options unchanged)")
+                return load_prepared(cache_dir)
+        except (json.JSONDecodeError, KeyError, OSError):
+            pass  # unreadable manifest: rebuild
+        log(f"inputs or options changed: rebuilding {cache_dir}")
+    datasets, report = read_ngsim(data_path, strict=strict)
+    log(f"read {report.rows_read:,} rows from {len(report.files)} file(s) in {time.perf_counter() - t0:.1f} s")
+    prep = build_samples(datasets, options)
+    summary = _summary(prep, datasets, report, 0.0, batch_size)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cache_dir / f".tmp-data-{key}-{os.getpid()}"
+    final = cache_dir / f"data-{key}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        for k in Prepared.ARRAYS:
+            np.save(tmp / f"{k}.npy", np.ascontiguousarray(getattr(prep, k)))
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    manifest = {"format_version": FORMAT_VERSION, "key": key, "data": final.name, "sources": sources,
+                "options": options.to_dict(), "strict": strict, "summary": summary,
+                "datasets": summary["datasets"]}
+    write_atomic_text(mpath, json.dumps(manifest, indent=2))
+    write_atomic_text(cache_dir / "summary.json", json.dumps(summary, indent=2))
+    for old in cache_dir.glob("data-*"):
+        if old.name != final.name:
+            shutil.rmtree(old, ignore_errors=True)
+    return load_prepared(cache_dir)

@@ -1,0 +1,222 @@
+"""The CS-LSTM NGSIM protocol (see docs in README): labels, split, social grid, samples.
+
+Everything is vectorised numpy. A prepared dataset keeps the tracks once (positions per
+row) and describes each sample by row indices, so histories and futures are gathered only
+when a batch is made:
+
+* target at frame t: row ``r``; history rows ``r-30, r-28, ..., r``; future rows
+  ``r+2, ..., r+50`` (the first ``n_fut`` of them exist);
+* neighbours in CSR form: ``nbr_ptr[s]:nbr_ptr[s+1]`` index ``nbr_row`` (the neighbour's
+  row at frame t) and ``nbr_cell`` (0..38, = 13 * column + row of the 13 x 3 grid).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from gisnet_jax.data.reader import RawDataset
+
+__all__ = ["ProtocolOptions", "Prepared", "build_samples", "T_HIST", "T_FUT", "STEP", "GRID_ROWS", "GRID_COLS",
+           "N_CELLS", "SPLITS"]
+
+T_HIST = 16  # history points: 3 s at 5 Hz, the last one at t
+T_FUT = 25  # future points: 5 s at 5 Hz
+STEP = 2  # downsampling 10 Hz -> 5 Hz
+HIST_FRAMES = (T_HIST - 1) * STEP  # 30
+FUT_FRAMES = T_FUT * STEP  # 50
+GRID_ROWS, GRID_COLS = 13, 3
+N_CELLS = GRID_ROWS * GRID_COLS
+CELL_FT = 15.0
+REACH_FT = 90.0
+SPLITS = ("train", "val", "test")
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolOptions:
+    """Options of the protocol. The defaults reproduce the CS-LSTM reference, quirks included.
+
+    neighbours_all_splits: False (reference): a neighbour whose vehicle id is in another split
+        has no track in the sample's split and is dropped. True: neighbours come from all
+        vehicles of the dataset.
+    merge_us101_lanes: True (reference): US-101 lanes 6 and above (auxiliary lane, ramps)
+        become lane 6. False: lane ids are kept as recorded.
+    """
+
+    neighbours_all_splits: bool = False
+    merge_us101_lanes: bool = True
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class Prepared:
+    """Tracks and samples of a prepared data set (all numpy arrays)."""
+
+    # per row, sorted by (dataset, vehicle, frame); tracks are contiguous
+    x: np.ndarray  # float32 [R], ft
+    y: np.ndarray  # float32 [R], ft
+    row_ds: np.ndarray  # int16 [R]
+    row_vid: np.ndarray  # int32 [R]
+    row_frame: np.ndarray  # int32 [R]
+    row_lane: np.ndarray  # int8 [R]
+    # per sample
+    s_row: np.ndarray  # int32 [S]
+    s_split: np.ndarray  # uint8 [S]: 0 train, 1 val, 2 test
+    s_lat: np.ndarray  # uint8 [S]: 1 keep, 2 left, 3 right
+    s_lon: np.ndarray  # uint8 [S]: 1 normal, 2 braking
+    s_nfut: np.ndarray  # uint8 [S]: valid future steps (1..25)
+    nbr_ptr: np.ndarray  # int64 [S+1]
+    nbr_row: np.ndarray  # int32 [M]
+    nbr_cell: np.ndarray  # uint8 [M]
+
+    ARRAYS = ("x", "y", "row_ds", "row_vid", "row_frame", "row_lane", "s_row", "s_split", "s_lat", "s_lon", "s_nfut",
+              "nbr_ptr", "nbr_row", "nbr_cell")
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.s_row)
+
+    def nbr_counts(self) -> np.ndarray:
+        return np.diff(self.nbr_ptr)
+
+    def split_indices(self, split: str) -> np.ndarray:
+        if split == "all":
+            return np.arange(self.n_samples)
+        return np.flatnonzero(self.s_split == SPLITS.index(split))
+
+
+def _mround(v):
+    """MATLAB's round (half away from zero) for non-negative values."""
+    return np.floor(v + 0.5)
+
+
+def _labels(vid, lane, y, start, end):
+    """Lateral and longitudinal maneuver labels of every row (reference definitions)."""
+    r = np.arange(len(vid))
+    ub = np.minimum(end, r + 40)
+    lb = np.maximum(start, r - 40)
+    right = (lane[ub] > lane) | (lane > lane[lb])
+    left = (lane[ub] < lane) | (lane < lane[lb])
+    lat = np.where(right, 3, np.where(left, 2, 1)).astype(np.uint8)
+    ub = np.minimum(end, r + 50)
+    lb = np.maximum(start, r - 30)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_fut = (y[ub] - y) / (ub - r)
+        v_hist = (y - y[lb]) / (r - lb)
+        brake = (v_fut / v_hist) < 0.8
+    lon = np.where(brake & (ub != r) & (lb != r), 2, 1).astype(np.uint8)
+    return lat, lon
+
+
+def _grid_pairs(t_pos, frame, lane, y, y_search, vid, order, comp, span, lanes_k):
+    """Neighbours of target rows `t_pos` (indices into the dataset arrays).
+
+    Returns (target, neighbour, cell) with one entry per occupied cell, where of several
+    vehicles in one cell the one listed later (larger vehicle id) wins, as in the reference.
+    """
+    out_t, out_n, out_c = [], [], []
+    key_t = (frame[t_pos] * lanes_k + lane[t_pos]).astype(np.float64)
+    ys = y_search[t_pos]
+    yt = y[t_pos]
+    for col, d in enumerate((-1, 0, 1)):
+        base = (key_t + d) * span
+        lo = np.searchsorted(comp, base + ys - REACH_FT - 1e-3, side="left")
+        hi = np.searchsorted(comp, base + ys + REACH_FT + 1e-3, side="right")
+        cnt = hi - lo
+        tot = int(cnt.sum())
+        if tot == 0:
+            continue
+        tgt = np.repeat(np.arange(len(t_pos)), cnt)
+        pos = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+        nb = order[pos]
+        dy = y[nb] - yt[tgt]
+        ok = np.abs(dy) < REACH_FT
+        if d == 0:
+            ok &= dy != 0
+        tgt, nb, dy = tgt[ok], nb[ok], dy[ok]
+        cell = (GRID_ROWS * col + _mround((dy + REACH_FT) / CELL_FT)).astype(np.int64)
+        # candidates of one (target, cell) are adjacent (sorted by y); keep the largest id
+        g = tgt * N_CELLS + cell
+        if len(g) == 0:
+            continue
+        starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+        packed = (vid[nb].astype(np.int64) << 32) | np.arange(len(nb), dtype=np.int64)
+        best = (np.maximum.reduceat(packed, starts) & 0xFFFFFFFF).astype(np.int64)
+        out_t.append(tgt[best])
+        out_n.append(nb[best])
+        out_c.append(cell[best])
+    if not out_t:
+        e = np.zeros(0, np.int64)
+        return e, e, e
+    tgt, nb, cell = (np.concatenate(a) for a in (out_t, out_n, out_c))
+    o = np.argsort(tgt, kind="stable")  # three sorted runs: a cheap merge
+    return tgt[o], nb[o], cell[o]
+
+
+def build_samples(datasets: list[RawDataset], options: ProtocolOptions = ProtocolOptions(),
+                  chunk: int = 400_000) -> Prepared:
+    """Applies the protocol to every dataset and concatenates the results."""
+    parts = []
+    row_base = 0
+    for d in datasets:
+        p = _build_one(d, options, chunk)
+        p["s_row"] = (p["s_row"] + row_base).astype(np.int32)
+        p["nbr_row"] = (p["nbr_row"] + row_base).astype(np.int32)
+        row_base += d.rows
+        parts.append(p)
+    cat = {k: np.concatenate([p[k] for p in parts]) if parts else np.zeros(0) for k in Prepared.ARRAYS if k != "nbr_ptr"}
+    counts = np.concatenate([p["nbr_count"] for p in parts]) if parts else np.zeros(0, np.int64)
+    cat["nbr_ptr"] = np.r_[0, np.cumsum(counts)].astype(np.int64)
+    return Prepared(**cat)
+
+
+def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:
+    vid, frame, y = d.vid, d.frame, d.y
+    lane = d.lane.copy()
+    if options.merge_us101_lanes and d.location == "us-101":
+        lane = np.minimum(lane, 6)
+    n = len(vid)
+    brk = np.r_[True, vid[1:] != vid[:-1]]
+    track = np.cumsum(brk) - 1
+    t_start = np.flatnonzero(brk)
+    t_end = np.r_[t_start[1:], n] - 1
+    start, end = t_start[track], t_end[track]
+    lat, lon = _labels(vid, lane, y, start, end)
+    # split by vehicle id, per dataset
+    max_id = vid.max()
+    split = np.where(vid <= _mround(0.7 * max_id), 0, np.where(vid <= _mround(0.8 * max_id), 1, 2)).astype(np.uint8)
+    r = np.arange(n)
+    is_sample = (r - start >= HIST_FRAMES) & (r + 1 < end)  # 31st frame at or before t; last frame after t+1
+    samples = np.flatnonzero(is_sample)
+    n_fut = np.minimum((end[samples] - samples) // STEP, T_FUT).astype(np.uint8)
+    # rows of one frame, sorted by (frame, lane, y): searchsorted finds grid neighbours
+    lanes_k = int(lane.max()) + 3
+    f0 = frame - frame.min()
+    y0 = y - y.min()
+    span = float(np.ceil(y0.max() + 4 * REACH_FT + 10))
+    order = np.lexsort((y0, lane, f0))
+    comp = (f0[order] * lanes_k + lane[order]).astype(np.float64) * span + y0[order]
+    nbr_t, nbr_n, nbr_c = [], [], []
+    for a in range(0, len(samples), chunk):
+        sp = samples[a:a + chunk]
+        tgt, nb, cell = _grid_pairs(sp, f0, lane, y, y0, vid, order, comp, span, lanes_k)
+        keep = nb - start[nb] >= HIST_FRAMES  # the neighbour needs all 16 history points
+        if not options.neighbours_all_splits:
+            keep &= split[nb] == split[sp[tgt]]
+        nbr_t.append(tgt[keep] + a)
+        nbr_n.append(nb[keep])
+        nbr_c.append(cell[keep])
+    nbr_t = np.concatenate(nbr_t) if nbr_t else np.zeros(0, np.int64)
+    return {
+        "x": d.x.astype(np.float32), "y": d.y.astype(np.float32),
+        "row_ds": np.full(n, d.id, np.int16), "row_vid": vid.astype(np.int32),
+        "row_frame": frame.astype(np.int32), "row_lane": lane.astype(np.int8),
+        "s_row": samples.astype(np.int64), "s_split": split[samples], "s_lat": lat[samples], "s_lon": lon[samples],
+        "s_nfut": n_fut,
+        "nbr_row": (np.concatenate(nbr_n) if nbr_n else np.zeros(0, np.int64)).astype(np.int64),
+        "nbr_cell": (np.concatenate(nbr_c) if nbr_c else np.zeros(0, np.int64)).astype(np.uint8),
+        "nbr_count": np.bincount(nbr_t, minlength=len(samples)).astype(np.int64),
+    }

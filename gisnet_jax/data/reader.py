@@ -1,0 +1,425 @@
+"""Readers for NGSIM trajectory data in the formats the US DOT publishes.
+
+Accepted inputs (plain, ``.gz`` or ``.zip``):
+
+* per-period raw text files: 18 whitespace-separated columns, no header
+  (``trajectories-0750am-0805am.txt``, ``us101-0750-0805.txt``, ...);
+* the combined CSV with a header (Vehicle_ID ... Location), filtered to us-101 / i-80;
+  its periods are separated by the offset ``Global_Time // 100 - Frame_ID``, which is
+  constant within a period;
+* any headered CSV with at least Vehicle_ID, Frame_ID (or Global_Time), Local_X, Local_Y
+  and Lane_ID.
+
+Every file becomes one or more `RawDataset`s, one per recording period, numbered like the
+CS-LSTM reference (1-3 US-101 07:50/08:05/08:20, 4-6 I-80 16:00/17:00/17:15).
+Units are feet throughout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import io
+import re
+import zipfile
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gisnet_jax.data.errors import DataAnomalyError, NGSIMFormatError
+
+__all__ = ["RawDataset", "ReadReport", "read_ngsim", "find_data_files", "RAW_COLUMN_NAMES", "MAX_LANE"]
+
+RAW_COLUMN_NAMES = ("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
+                    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
+                    "Following", "Space_Headway", "Time_Headway")
+_RAW_USE = {"Vehicle_ID": 0, "Frame_ID": 1, "Local_X": 4, "Local_Y": 5, "Lane_ID": 13, "Time_Headway": 17}
+MAX_LANE = 9  # US-101 has lanes 1-8 (6 auxiliary, 7 on-ramp, 8 off-ramp), I-80 1-7
+_DATA_SUFFIXES = (".txt", ".csv", ".txt.gz", ".csv.gz", ".gz", ".zip")
+
+# (start hhmm) -> (dataset id, location, period label)
+_KNOWN_PERIODS = {
+    "0750": (1, "us-101", "07:50-08:05"), "0805": (2, "us-101", "08:05-08:20"), "0820": (3, "us-101", "08:20-08:35"),
+    "1600": (4, "i-80", "16:00-16:15"), "0400": (4, "i-80", "16:00-16:15"),
+    "1700": (5, "i-80", "17:00-17:15"), "0500": (5, "i-80", "17:00-17:15"),
+    "1715": (6, "i-80", "17:15-17:30"), "0515": (6, "i-80", "17:15-17:30"),
+}
+_LOCAL_UTC_OFFSET_MS = -7 * 3600 * 1000  # both sites recorded under PDT
+
+
+@dataclasses.dataclass
+class RawDataset:
+    """One recording period: rows sorted by (vehicle, frame), each track contiguous."""
+
+    id: int
+    location: str
+    period: str
+    source: str
+    vid: np.ndarray  # int64 [rows]
+    frame: np.ndarray  # int64 [rows]
+    x: np.ndarray  # float64 [rows], lateral, ft
+    y: np.ndarray  # float64 [rows], longitudinal, ft
+    lane: np.ndarray  # int64 [rows]
+
+    @property
+    def rows(self) -> int:
+        return len(self.vid)
+
+
+@dataclasses.dataclass
+class ReadReport:
+    rows_read: int = 0
+    rows_dropped: Counter = dataclasses.field(default_factory=Counter)
+    files: list = dataclasses.field(default_factory=list)
+    notes: list = dataclasses.field(default_factory=list)
+
+
+def _strip_suffix(name: str) -> str:
+    name = name.lower()
+    for s in (".gz", ".zip"):
+        if name.endswith(s):
+            name = name[: -len(s)]
+    return name
+
+
+def _first_line(path: Path) -> str:
+    """First line of a possibly compressed text file ('' when empty)."""
+    name = path.name.lower()
+    try:
+        if name.endswith(".gz"):
+            f = io.TextIOWrapper(gzip.open(path, "rb"), errors="replace")
+        elif name.endswith(".zip"):
+            z = zipfile.ZipFile(path)
+            members = [m for m in z.namelist() if not m.endswith("/")]
+            if len(members) != 1:
+                raise NGSIMFormatError(path, f"zip archive holds {len(members)} files", expected="exactly one data file")
+            f = io.TextIOWrapper(z.open(members[0]), errors="replace")
+        else:
+            f = open(path, errors="replace")
+        with f:
+            for line in f:
+                if line.strip():
+                    return line
+    except (OSError, EOFError, zipfile.BadZipFile) as e:
+        raise NGSIMFormatError(path, f"cannot be read: {e}") from None
+    return ""
+
+
+def _looks_numeric(tokens) -> bool:
+    try:
+        [float(t) for t in tokens]
+        return True
+    except ValueError:
+        return False
+
+
+def find_data_files(path: str | Path, report: ReadReport | None = None) -> list[Path]:
+    """The NGSIM data files at `path`: the file itself, or those a folder holds."""
+    path = Path(path)
+    if not path.exists():
+        raise NGSIMFormatError(path, "no such file or folder", expected="an NGSIM file or a folder of them")
+    if path.is_file():
+        return [path]
+    found = []
+    for p in sorted(path.iterdir()):
+        if p.name.startswith(".") or not p.is_file():
+            continue
+        if not _strip_suffix(p.name).endswith((".txt", ".csv")):
+            if report is not None:
+                report.notes.append(f"skipped {p.name}: not a .txt/.csv(.gz/.zip) file")
+            continue
+        line = _first_line(p)
+        tokens = line.replace(",", " ").split()
+        if not tokens or not (_looks_numeric(tokens) or "vehicle_id" in line.lower()):
+            if report is not None:
+                report.notes.append(f"skipped {p.name}: not NGSIM data (first line: {line.strip()[:40]!r})")
+            continue
+        found.append(p)
+    if not found:
+        raise NGSIMFormatError(path, "folder holds no NGSIM data file",
+                               expected="raw .txt trajectories or a CSV with a Vehicle_ID header")
+    return found
+
+
+# ----------------------------------------------------------------------------------------
+# parsing
+
+
+def _first_bad_numeric(path: Path, usecols, names, header, sep, line_offset):
+    """Finds the first non-numeric value by re-reading the used columns as text."""
+    raw = pd.read_csv(path, sep=sep, header=header, usecols=usecols, dtype=str, engine="c" if sep == "," else None,
+                      keep_default_na=False, skip_blank_lines=True)
+    raw.columns = names
+    for c in names:
+        vals = pd.to_numeric(raw[c], errors="coerce")
+        bad = np.flatnonzero(vals.isna().to_numpy() & (raw[c].str.strip() != "").to_numpy())
+        if len(bad):
+            i = int(bad[0])
+            return NGSIMFormatError(path, f"non-numeric value {raw[c].iloc[i]!r}", line=i + line_offset, column=c,
+                                    expected="a number")
+    return None
+
+
+def _read_raw_text(path: Path) -> pd.DataFrame:
+    first = _first_line(path)
+    if not first.strip():
+        raise NGSIMFormatError(path, "empty file", expected="18 whitespace-separated columns per line")
+    n = len(first.split())
+    if n != 18:
+        raise NGSIMFormatError(path, f"{n} columns", line=1, expected="18 whitespace-separated columns "
+                               "(Vehicle_ID ... Time_Headway) of the raw NGSIM format")
+    names = list(_RAW_USE)
+    try:
+        df = pd.read_csv(path, sep=r"\s+", header=None, usecols=list(_RAW_USE.values()), dtype=np.float64)
+    except pd.errors.ParserError as e:
+        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
+        if m:
+            raise NGSIMFormatError(path, f"{m.group(3)} columns", line=int(m.group(2)),
+                                   expected="18 columns like the first line") from None
+        raise NGSIMFormatError(path, f"cannot be parsed: {e}") from None
+    except ValueError:
+        err = _first_bad_numeric(path, list(_RAW_USE.values()), names, None, r"\s+", 1)
+        if err:
+            raise err from None
+        raise
+    df.columns = names
+    missing = np.flatnonzero(df["Time_Headway"].isna().to_numpy())
+    if len(missing):
+        raise NGSIMFormatError(path, "too few columns", line=int(missing[0]) + 1, expected="18 columns")
+    return df.drop(columns="Time_Headway")
+
+
+_CANON = {c.lower(): c for c in RAW_COLUMN_NAMES + ("Location",)}
+
+
+def _read_csv(path: Path) -> pd.DataFrame:
+    first = _first_line(path)
+    if not first.strip():
+        raise NGSIMFormatError(path, "empty file", expected="a header line and data rows")
+    header = [h.strip().strip('"') for h in first.strip().split(",")]
+    lower = {h.lower(): h for h in header}
+    if "vehicle_id" not in lower:
+        raise NGSIMFormatError(path, "no Vehicle_ID column in the header", line=1,
+                               expected="a CSV header naming Vehicle_ID, Frame_ID, Local_X, Local_Y, Lane_ID")
+    need = ["vehicle_id", "local_x", "local_y", "lane_id"]
+    missing = [_CANON[c] for c in need if c not in lower]
+    if "frame_id" not in lower and "global_time" not in lower:
+        missing.append("Frame_ID (or Global_Time)")
+    if missing:
+        raise NGSIMFormatError(path, f"missing required columns: {', '.join(missing)}", line=1,
+                               expected="at least Vehicle_ID, Frame_ID or Global_Time, Local_X, Local_Y, Lane_ID")
+    use = [lower[c] for c in ("vehicle_id", "frame_id", "global_time", "local_x", "local_y", "lane_id", "location")
+           if c in lower]
+    dtypes = {c: (str if c.lower() == "location" else np.float64) for c in use}
+    try:
+        df = pd.read_csv(path, usecols=use, dtype=dtypes, engine="c")
+    except pd.errors.ParserError as e:
+        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
+        if m:
+            raise NGSIMFormatError(path, f"{m.group(3)} columns", line=int(m.group(2)),
+                                   expected=f"{len(header)} columns like the header") from None
+        raise NGSIMFormatError(path, f"cannot be parsed: {e}") from None
+    except ValueError:
+        num = [c for c in use if c.lower() != "location"]
+        err = _first_bad_numeric(path, num, num, 0, ",", 2)
+        if err:
+            raise err from None
+        raise
+    if len(df) == 0:
+        raise NGSIMFormatError(path, "empty file: a header but no data rows", expected="data rows")
+    df.columns = [_CANON[c.lower()] for c in df.columns]
+    return df
+
+
+def _check_values(path: Path, df: pd.DataFrame, line_offset: int) -> None:
+    for c in ("Vehicle_ID", "Frame_ID", "Local_X", "Local_Y", "Lane_ID"):
+        if c not in df:
+            continue
+        bad = np.flatnonzero(~np.isfinite(df[c].to_numpy()))
+        if len(bad):
+            raise NGSIMFormatError(path, "missing value", line=int(bad[0]) + line_offset, column=c,
+                                   expected="a number in every row")
+    lane = df["Lane_ID"].to_numpy()
+    bad = np.flatnonzero((lane < 1) | (lane > MAX_LANE) | (lane != np.round(lane)))
+    if len(bad):
+        raise NGSIMFormatError(path, f"lane {lane[bad[0]]:g} out of range", line=int(bad[0]) + line_offset,
+                               column="Lane_ID", expected=f"an integer lane 1..{MAX_LANE} (1 = leftmost)")
+    # Units: NGSIM lanes are about 12 ft wide; in metres they are about 3.7 apart.
+    x = df["Local_X"].to_numpy()
+    med = pd.Series(x).groupby(lane).median()
+    counts = pd.Series(lane).value_counts()
+    med = med[counts.reindex(med.index).to_numpy() >= 20]
+    if len(med) >= 2:
+        width = float(np.median(np.diff(med.to_numpy()) / np.diff(med.index.to_numpy())))
+        if width < 7.0:
+            raise NGSIMFormatError(path, f"Local_X looks like metres: adjacent lanes lie {width:.2f} units apart",
+                                   column="Local_X", expected="feet (NGSIM lanes are about 12 ft wide)")
+
+
+def _normalise_location(v: str) -> str:
+    s = str(v).strip().lower().replace("_", "-").replace(" ", "")
+    if s in ("us-101", "us101", "101"):
+        return "us-101"
+    if s in ("i-80", "i80", "80"):
+        return "i-80"
+    return s
+
+
+def _period_from_name(path: Path):
+    name = _strip_suffix(path.name)
+    m = re.search(r"(\d{4})(?:am|pm)?[-_](\d{4})(?:am|pm)?", name)
+    loc = "us-101" if ("101" in name) else ("i-80" if re.search(r"i-?80", name) else None)
+    if m and m.group(1) in _KNOWN_PERIODS:
+        ds_id, known_loc, label = _KNOWN_PERIODS[m.group(1)]
+        if loc in (None, known_loc):
+            return ds_id, known_loc, label
+    label = f"{m.group(1)[:2]}:{m.group(1)[2:]}-{m.group(2)[:2]}:{m.group(2)[2:]}" if m else name
+    return None, loc or "unknown", label
+
+
+def _period_from_time(location: str, t0_ms: float):
+    local = (t0_ms + _LOCAL_UTC_OFFSET_MS) / 1000.0
+    minutes = int(round(local / 60.0)) % (24 * 60)
+    best = None
+    for hhmm, (ds_id, loc, label) in _KNOWN_PERIODS.items():
+        if loc != location or hhmm in ("0400", "0500", "0515"):  # 12-hour aliases of file names
+            continue
+        m0 = int(hhmm[:2]) * 60 + int(hhmm[2:])
+        if abs(m0 - minutes) <= 10 and (best is None or abs(m0 - minutes) < best[0]):
+            best = (abs(m0 - minutes), ds_id, label)
+    if best:
+        return best[1], best[2]
+    return None, f"{minutes // 60:02d}:{minutes % 60:02d}"
+
+
+def _split_periods(df: pd.DataFrame):
+    """Groups rows into periods by (location, Global_Time//100 - Frame_ID)."""
+    if "Global_Time" in df and "Frame_ID" in df:
+        off = (np.floor(df["Global_Time"].to_numpy() / 100.0) - df["Frame_ID"].to_numpy()).astype(np.int64)
+        uniq = np.unique(off)
+        cluster_of_uniq = np.cumsum(np.r_[0, np.diff(uniq) > 10])
+        cluster = cluster_of_uniq[np.searchsorted(uniq, off)]
+    else:
+        cluster = np.zeros(len(df), dtype=np.int64)
+        if "Frame_ID" not in df:
+            df["Frame_ID"] = np.floor(df["Global_Time"] / 100.0) - np.floor(df["Global_Time"].min() / 100.0)
+    df["_period"] = cluster
+    return df
+
+
+def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, what: str):
+    """Drops exact duplicates, conflicting (vehicle, frame) rows and gaps; returns sorted arrays."""
+    cols = ["Vehicle_ID", "Frame_ID", "Local_X", "Local_Y", "Lane_ID"]
+    d = ds_rows[cols]
+    n0 = len(d)
+    dup = d.duplicated(keep="first").to_numpy()
+    if dup.any():
+        if strict:
+            i = int(np.flatnonzero(dup)[0])
+            raise DataAnomalyError(path, f"{int(dup.sum())} exact duplicate rows in {what}",
+                                   line=int(ds_rows.index[i]) + report.files[-1]["line_offset"],
+                                   expected="unique rows (drop --strict to drop and count them)")
+        report.rows_dropped["duplicate_row"] += int(dup.sum())
+        d = d[~dup]
+    conflict = d.duplicated(subset=["Vehicle_ID", "Frame_ID"], keep="first").to_numpy()
+    if conflict.any():
+        if strict:
+            i = int(np.flatnonzero(conflict)[0])
+            raise DataAnomalyError(path, f"{int(conflict.sum())} rows repeat a (Vehicle_ID, Frame_ID) with other values"
+                                   f" in {what}", line=int(d.index[i]) + report.files[-1]["line_offset"],
+                                   expected="one row per vehicle and frame")
+        report.rows_dropped["conflicting_row"] += int(conflict.sum())
+        d = d[~conflict]
+    vid = d["Vehicle_ID"].to_numpy().astype(np.int64)
+    frame = d["Frame_ID"].to_numpy().astype(np.int64)
+    order = np.lexsort((frame, vid))
+    vid, frame = vid[order], frame[order]
+    x = d["Local_X"].to_numpy()[order]
+    y = d["Local_Y"].to_numpy()[order]
+    lane = d["Lane_ID"].to_numpy().astype(np.int64)[order]
+    # Contiguous segments; each vehicle keeps its longest one.
+    brk = np.r_[True, (vid[1:] != vid[:-1]) | (frame[1:] != frame[:-1] + 1)]
+    seg = np.cumsum(brk) - 1
+    seg_start = np.flatnonzero(brk)
+    seg_len = np.diff(np.r_[seg_start, len(vid)])
+    if len(seg_start) != len(np.unique(vid)):
+        if strict:
+            raise DataAnomalyError(path, f"tracks with gaps in {what}", column="Frame_ID",
+                                   expected="consecutive frames along each track")
+        seg_vid = vid[seg_start]
+        # longest segment per vehicle (first on ties)
+        o = np.lexsort((-seg_len, seg_vid))
+        first = np.r_[True, seg_vid[o][1:] != seg_vid[o][:-1]]
+        keep_seg = np.zeros(len(seg_start), bool)
+        keep_seg[o[first]] = True
+        keep = keep_seg[seg]
+        report.rows_dropped["track_gap"] += int((~keep).sum())
+        vid, frame, x, y, lane = vid[keep], frame[keep], x[keep], y[keep], lane[keep]
+    assert len(vid) <= n0
+    return vid, frame, x, y, lane
+
+
+def _read_file(path: Path, report: ReadReport, strict: bool) -> list[RawDataset]:
+    first = _first_line(path)
+    is_csv = "vehicle_id" in first.lower()
+    df = _read_csv(path) if is_csv else _read_raw_text(path)
+    line_offset = 2 if is_csv else 1
+    report.files.append({"path": str(path), "format": "csv" if is_csv else "raw", "rows": len(df),
+                         "line_offset": line_offset})
+    report.rows_read += len(df)
+    if "Location" in df:
+        loc = df["Location"].map(_normalise_location)
+        other = ~loc.isin(["us-101", "i-80"]).to_numpy()
+        if other.any():
+            report.rows_dropped["other_location"] += int(other.sum())
+            df, loc = df[~other], loc[~other]
+        if len(df) == 0:
+            raise NGSIMFormatError(path, "no rows of us-101 or i-80", column="Location",
+                                   expected="Location values us-101 or i-80")
+        df = df.assign(Location=loc.to_numpy())
+    _check_values(path, df, line_offset)
+    name_id, name_loc, name_label = _period_from_name(path)
+    if "Location" not in df:
+        df["Location"] = name_loc
+    df = _split_periods(df)
+    groups = df.groupby(["Location", "_period"], sort=True)
+    out = []
+    for (location, _), rows in groups:
+        if groups.ngroups == 1 and name_id is not None and location == name_loc:
+            ds_id, label = name_id, name_label
+        elif "Global_Time" in rows:
+            ds_id, label = _period_from_time(location, float(rows["Global_Time"].min()))
+        else:
+            ds_id, label = None, name_label
+        what = f"{location} {label}"
+        vid, frame, x, y, lane = _clean(rows, path, report, strict, what)
+        out.append(RawDataset(ds_id or 0, location, label, str(path), vid, frame, x, y, lane))
+    return out
+
+
+def read_ngsim(path: str | Path, strict: bool = False) -> tuple[list[RawDataset], ReadReport]:
+    """Reads every NGSIM file at `path` (a file or a folder) into per-period datasets.
+
+    Anomalies inside valid data (exact duplicate rows, repeated (vehicle, frame) keys, tracks
+    with gaps, other locations) are dropped and counted in ``report.rows_dropped``; with
+    ``strict=True`` they raise `DataAnomalyError`. Structural problems raise `NGSIMFormatError`.
+    """
+    report = ReadReport()
+    datasets = []
+    for f in find_data_files(path, report):
+        datasets.extend(_read_file(f, report, strict))
+    # Number unknown periods after the six known ones; refuse two sources for one period.
+    used = {}
+    next_id = 7
+    for d in sorted(datasets, key=lambda d: (d.id == 0, d.source, d.period)):
+        if d.id == 0:
+            d.id = next_id
+            next_id += 1
+        if d.id in used:
+            raise NGSIMFormatError(d.source, f"dataset {d.id} ({d.location} {d.period}) is also in {used[d.id]}",
+                                   expected="each recording period in one file only")
+        used[d.id] = d.source
+    datasets.sort(key=lambda d: d.id)
+    return datasets, report

@@ -1,0 +1,122 @@
+"""RMSE exactly as the protocol defines it, and the Table I layout.
+
+RMSE_j = sqrt( sum_samples mask * ((x^ - x)^2 + (y^ - y)^2) / sum_samples mask ) * 0.3048,
+per future step j; horizons 1..5 s are steps 5, 10, 15, 20, 25. It is the root of the mean
+over samples, not a mean of per-sample roots.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gisnet_jax.data.batching import BatchSpec, iterate_batches
+from gisnet_jax.data.protocol import Prepared
+
+__all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "make_eval_step",
+           "evaluate_split", "rmse_table_md"]
+
+FT_TO_M = 0.3048
+HORIZONS_S = (1, 2, 3, 4, 5)
+HORIZON_STEPS = (4, 9, 14, 19, 24)  # 0-based indices of steps 5, 10, 15, 20, 25
+
+# The paper's Table I (RMSE in metres), published numbers on NGSIM US-101 + I-80.
+PUBLISHED = {
+    "CV": (0.73, 1.78, 3.13, 4.78, 6.68),
+    "GAIL-GRU": (0.69, 1.51, 2.55, 3.65, 4.71),
+    "V-LSTM": (0.68, 1.65, 2.91, 4.46, 6.27),
+    "S-LSTM": (0.65, 1.31, 2.16, 3.25, 4.55),
+    "CS-LSTM": (0.61, 1.27, 2.09, 3.10, 4.37),
+    "NLS-LSTM": (0.56, 1.22, 2.02, 3.03, 4.30),
+    "MATS": (0.66, 1.34, 2.08, 2.97, 4.13),
+    "GISNet": (0.33, 0.83, 1.42, 2.14, 3.23),
+}
+DISPLAY = {"cv": "CV", "v_lstm": "V-LSTM", "s_lstm": "S-LSTM", "cs_lstm": "CS-LSTM", "nls_lstm": "NLS-LSTM",
+           "gisnet": "GISNet"}
+
+
+def rmse_from_sums(sq_sum: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Per-step RMSE in metres from summed squared errors (ft^2) and counts."""
+    return np.sqrt(np.asarray(sq_sum, np.float64) / np.maximum(np.asarray(count, np.float64), 1)) * FT_TO_M
+
+
+def rmse_from_predictions(pred: np.ndarray, fut: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per-step RMSE in metres of predictions [S, 25, 2] against the future, masked."""
+    err = ((pred.astype(np.float64) - fut) ** 2).sum(-1)
+    return rmse_from_sums(np.where(mask, err, 0.0).sum(0), mask.sum(0))
+
+
+def make_eval_step(model):
+    @jax.jit
+    def eval_step(variables, batch):
+        pred = model.apply(variables, batch, train=False)
+        mask = batch.fut_mask & batch.sample_mask[:, None]
+        err = jnp.sum((pred - batch.fut) ** 2, -1)
+        return pred, jnp.sum(jnp.where(mask, err, 0.0), 0), jnp.sum(mask, 0)
+
+    return eval_step
+
+
+def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, spec: BatchSpec, *,
+                   collect: bool = False, max_batches: int | None = None, progress: bool = False,
+                   desc: str = "eval") -> dict:
+    """RMSE over `indices` (in order). With collect=True also returns every prediction."""
+    sq = np.zeros(25)
+    cnt = np.zeros(25)
+    preds, futs, masks, ids = [], [], [], []
+    for i, batch in enumerate(iterate_batches(prep, indices, spec, shuffle=False, progress=progress, desc=desc)):
+        if max_batches is not None and i >= max_batches:
+            break
+        pred, s, c = eval_step(variables, batch)
+        sq += np.asarray(s, np.float64)
+        cnt += np.asarray(c)
+        if collect:
+            k = int(batch.sample_mask.sum())
+            preds.append(np.asarray(pred)[:k])
+            futs.append(batch.fut[:k])
+            masks.append(batch.fut_mask[:k])
+            ids.append(batch.sample_index[:k])
+    out = {"rmse_m_per_step": rmse_from_sums(sq, cnt), "n": int(cnt[0])}
+    out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
+    if collect:
+        cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)
+        out["pred"] = cat(preds, (0, 25, 2), np.float32)
+        out["fut"] = cat(futs, (0, 25, 2), np.float32)
+        out["mask"] = cat(masks, (0, 25), bool)
+        out["sample_index"] = cat(ids, (0,), np.int32)
+    return out
+
+
+def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
+    """Table I layout: published rows, then this run's rows, clearly labelled."""
+    head = "| model | source | 1 s | 2 s | 3 s | 4 s | 5 s |\n| --- | --- | --- | --- | --- | --- | --- |\n"
+    lines = [f"| {m} | published (paper's Table I, NGSIM US-101 + I-80) | " + " | ".join(f"{v:.2f}" for v in vals)
+             + " |" for m, vals in PUBLISHED.items()]
+    for r in rows:
+        name = DISPLAY.get(r["model"], r["model"])
+        if r.get("variant") and r["variant"] != r["model"]:
+            name = f"{name} ({r['variant']})"
+        lines.append(f"| **{name}** | this run, {r['split']} split, n = {r['n_test']:,} | "
+                     + " | ".join(f"{v:.2f}" for v in r["rmse_m"]) + " |")
+    opts = ", ".join(f"{k}={v}" for k, v in sorted(options.items()))
+    return ("# RMSE (m) at 1-5 s\n\n" + head + "\n".join(lines) + "\n\n"
+            f"This run: data {data_desc}; options: {opts}.\n\n"
+            "Published rows are the paper's numbers on real NGSIM and are not comparable with runs on other data.\n")
+
+
+def write_json(path: Path, obj) -> None:
+    from gisnet_jax.data.errors import write_atomic_text
+
+    write_atomic_text(Path(path), json.dumps(obj, indent=2, default=_jsonable))
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))

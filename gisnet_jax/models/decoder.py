@@ -1,0 +1,50 @@
+"""Trajectory generation (Fig. 2, right): an LSTM decoder that emits 25 (x, y) points.
+
+"repeat" feeds the fused encoding at every step (CS-LSTM); "autoregressive" also feeds
+the previous predicted point. Output: [B, 25, 2] feet relative to the target at t, 5 Hz.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from gisnet_jax.models.encoder import UNROLL, lstm_step, lstm_time_major
+
+Array = jax.Array
+
+__all__ = ["Decoder"]
+
+
+class Decoder(nn.Module):
+    hidden: int = 128
+    steps: int = 25
+    mode: str = "repeat"
+
+    @nn.compact
+    def __call__(self, enc: Array) -> Array:
+        b = enc.shape[0]
+        if self.mode not in ("repeat", "autoregressive"):
+            raise ValueError(f"unknown decoder mode {self.mode!r}; valid: 'repeat', 'autoregressive'")
+        # The input is the same at every step: its gate projection is computed once.
+        ge = nn.Dense(4 * self.hidden, name="input")(enc)
+        wh = self.param("recurrent", nn.initializers.orthogonal(), (self.hidden, 4 * self.hidden), enc.dtype)
+        if self.mode == "repeat":
+            gx = jnp.broadcast_to(ge[None], (self.steps,) + ge.shape)
+            hs = lstm_time_major(gx, wh, jnp.zeros((b, self.hidden), enc.dtype))  # [T, B, H]
+            return jnp.swapaxes(nn.Dense(2, name="out")(hs), 0, 1)
+        wp = self.param("prev_point", nn.initializers.lecun_normal(), (2, 4 * self.hidden), enc.dtype)
+        kernel = self.param("out_kernel", nn.initializers.lecun_normal(), (self.hidden, 2), enc.dtype)
+        bias = self.param("out_bias", nn.initializers.zeros, (2,), enc.dtype)
+
+        def step(carry, _):
+            h, c, prev = carry
+            (h, c), _ = lstm_step((h, c), ge + prev @ wp, wh)
+            p = h @ kernel + bias
+            return (h, c, p), p
+
+        z = jnp.zeros((b, self.hidden), enc.dtype)
+        _, ps = jax.lax.scan(step, (z, z, jnp.zeros((b, 2), enc.dtype)), None, length=self.steps,
+                             unroll=UNROLL)
+        return jnp.swapaxes(ps, 0, 1)

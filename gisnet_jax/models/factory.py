@@ -1,0 +1,54 @@
+"""One factory for every named model: GISNet, the Table I baselines, and ablations of GISNet."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from gisnet_jax.models.cv import ConstantVelocityKF
+from gisnet_jax.models.gisnet import ModelConfig, TrajectoryModel
+
+__all__ = ["MODEL_NAMES", "model_config", "create_model", "is_trainable"]
+
+# name -> how it differs from GISNet
+_BASE = {
+    "cv": None,
+    "v_lstm": dict(social="none", use_info=False),
+    "s_lstm": dict(social="fc", use_info=False),
+    "cs_lstm": dict(social="conv", use_info=False),
+    "nls_lstm": dict(social="attention", use_info=False),
+    "gisnet": dict(),
+}
+MODEL_NAMES = tuple(_BASE)
+ABLATION_FIELDS = ("use_traj", "social", "use_info", "gcn_layers", "gcn_width", "graph", "decoder", "dropout",
+                   "batch_norm")
+
+
+def model_config(name: str, **overrides) -> ModelConfig:
+    """The config of a named model; `overrides` (ablation switches) apply on top."""
+    if name not in _BASE:
+        raise ValueError(f"unknown model {name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    if name == "cv":
+        return ModelConfig(name="cv", **overrides)
+    fields = dict(_BASE[name])
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    return ModelConfig(name=name, **fields)
+
+
+def is_trainable(config: ModelConfig) -> bool:
+    return config.name != "cv"
+
+
+def create_model(config: ModelConfig | str):
+    """A flax module for `config` (or a model name): `init(rngs, batch)`, `apply(vars, batch, train)`."""
+    if isinstance(config, str):
+        config = model_config(config)
+    if config.name == "cv":
+        return ConstantVelocityKF()
+    if config.name not in _BASE:
+        raise ValueError(f"unknown model {config.name!r}; valid models: {', '.join(MODEL_NAMES)}")
+    return TrajectoryModel(config)
+
+
+def config_from_dict(d: dict) -> ModelConfig:
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    return ModelConfig(**{k: v for k, v in d.items() if k in names})

@@ -1,0 +1,115 @@
+"""The assembled models: GISNet and the Table I baselines that share its blocks.
+
+    encoder (shared LSTM) -> x_traj (target) + neighbour encodings
+    neighbour encodings -> 13 x 3 grid -> social net -> x_social
+    target + neighbours -> star-graph GCN -> x_info
+    [x_traj, x_social, x_info] -> batch norm, dropout -> LSTM decoder -> 25 x (x, y)
+
+Every branch can be switched off for ablations; the baselines are configurations of the
+same module (see `gisnet_jax.models.factory`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from gisnet_jax.models.decoder import Decoder
+from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
+from gisnet_jax.models.graph import GCN
+from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention, social_grid
+
+Array = jax.Array
+
+__all__ = ["ModelConfig", "TrajectoryModel"]
+
+SOCIAL_KINDS = ("none", "conv", "fc", "attention")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and switches of a model. Defaults: GISNet as in the paper, CS-LSTM's sizes."""
+
+    name: str = "gisnet"
+    use_traj: bool = True  # x_traj: the target's own encoding
+    social: str = "conv"  # x_social: "none", "conv" (CS-LSTM), "fc" (S-LSTM), "attention" (NLS-LSTM)
+    use_info: bool = True  # x_info: the GCN branch
+    gcn_layers: int = 2
+    gcn_width: int = 64
+    graph: str = "star"  # "star" (paper) or "full"
+    decoder: str = "repeat"  # "repeat" or "autoregressive"
+    emb_dim: int = 32
+    enc_dim: int = 64
+    dyn_dim: int = 32
+    dec_dim: int = 128
+    batch_norm: bool = True
+    dropout: float = 0.1
+    # fixed rescaling of positions into and out of the network (lateral, longitudinal), ft;
+    # keeps activations and outputs of order one, no learned parameters
+    pos_scale_ft: tuple = (10.0, 100.0)
+    # "displacement": the decoder emits per-step displacements that are summed into
+    # positions (a constant output is constant velocity); "position": positions directly
+    output: str = "displacement"
+
+    def __post_init__(self):
+        if self.social not in SOCIAL_KINDS:
+            raise ValueError(f"unknown social branch {self.social!r}; valid: {', '.join(SOCIAL_KINDS)}")
+        if self.graph not in ("star", "full"):
+            raise ValueError(f"unknown graph {self.graph!r}; valid: star, full")
+        if self.decoder not in ("repeat", "autoregressive"):
+            raise ValueError(f"unknown decoder {self.decoder!r}; valid: repeat, autoregressive")
+        if self.output not in ("displacement", "position"):
+            raise ValueError(f"unknown output {self.output!r}; valid: displacement, position")
+        if not (self.use_traj or self.social != "none" or self.use_info):
+            raise ValueError("at least one of x_traj, x_social and x_info must be on")
+
+    @property
+    def needs_neighbours(self) -> bool:
+        return self.social != "none" or self.use_info
+
+
+class TrajectoryModel(nn.Module):
+    """(variables, batch) -> predicted future [B, 25, 2] in feet."""
+
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, batch, train: bool = False) -> Array:
+        cfg = self.config
+        b = batch.hist.shape[0]
+        scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
+        encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
+        if cfg.needs_neighbours:
+            # one pass of the shared LSTM over targets and the neighbour budget together
+            enc = encoder(jnp.concatenate([batch.hist, batch.nbr_hist]) / scale)
+            target_enc, nbr_enc = enc[:b], enc[b:]
+        else:
+            target_enc, nbr_enc = encoder(batch.hist / scale), None
+        feats = []
+        if cfg.use_traj:
+            feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
+        if cfg.social in ("conv", "fc"):
+            grid = social_grid(nbr_enc, batch.nbr_cell, batch.nbr_scene, batch.nbr_mask, b)
+            net = ConvSocial(name="social") if cfg.social == "conv" else FCSocial(name="social")
+            feats.append(net(grid))
+        elif cfg.social == "attention":
+            feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
+                                                          batch.nbr_mask))
+        if cfg.use_info:
+            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, name="gcn")(
+                target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask))
+        x = jnp.concatenate(feats, axis=-1)
+        if cfg.batch_norm:
+            x = nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(
+                x, mask=batch.sample_mask[:, None])
+        if cfg.dropout > 0:
+            x = nn.Dropout(cfg.dropout, deterministic=not train)(x)
+        out = Decoder(cfg.dec_dim, 25, cfg.decoder, name="decoder")(x)
+        if cfg.output == "displacement":
+            out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
+        else:
+            out = out * scale
+        return out

@@ -1,0 +1,106 @@
+"""Graph information sharing (Fig. 2, top): a two-layer GCN over each scene's graph.
+
+Batched graphs use jraph's `GraphsTuple` form, padded to static sizes: the nodes of a
+batch are its B targets, its N neighbour slots and one padding node; senders/receivers
+index across the whole batch, which is the paper's block-diagonal "fusion graph".
+Aggregation is a segment sum, so each layer is
+
+    H' = D^-1/2 (A + I) D^-1/2 H W            (the paper's eq. 6, one layer)
+
+with D the degree of A + I. Padding edges carry weight 0, so padding changes no real
+output. `star_graph` builds the paper's target-neighbour star; `fully_connected_layer`
+gives the ablation with every vehicle of a scene joined to every other, in closed form
+(A + I is all ones, so the layer is a per-scene mean of HW).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+import jraph
+
+Array = jax.Array
+
+__all__ = ["StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
+
+
+class StarGraph(NamedTuple):
+    """A padded batch of star graphs with self loops, plus the edge weights (1 real, 0 padding)."""
+
+    graph: jraph.GraphsTuple
+    edge_weight: Array  # [E]
+
+
+def star_graph(sample_mask: Array, nbr_scene: Array, nbr_mask: Array) -> StarGraph:
+    """Star graphs of a batch: node b is target b, node B + i is neighbour slot i, and node
+    B + N absorbs padding. Edges: neighbour <-> its target, and a self loop on every node."""
+    b, n = sample_mask.shape[0], nbr_scene.shape[0]
+    pad = b + n
+    nbr_nodes = b + jnp.arange(n)
+    tgt = jnp.where(nbr_mask, nbr_scene, pad)
+    nbr = jnp.where(nbr_mask, nbr_nodes, pad)
+    self_nodes = jnp.arange(b + n)
+    self_ok = jnp.concatenate([sample_mask, nbr_mask])
+    senders = jnp.concatenate([nbr, tgt, jnp.where(self_ok, self_nodes, pad)])
+    receivers = jnp.concatenate([tgt, nbr, jnp.where(self_ok, self_nodes, pad)])
+    weight = jnp.concatenate([nbr_mask, nbr_mask, self_ok]).astype(jnp.float32)
+    graph_of_node = jnp.concatenate([jnp.arange(b), jnp.where(nbr_mask, nbr_scene, b), jnp.array([b])])
+    n_node = jax.ops.segment_sum(jnp.ones(b + n + 1, jnp.int32), graph_of_node, num_segments=b + 1)
+    n_edge = jax.ops.segment_sum(weight.astype(jnp.int32), graph_of_node[receivers], num_segments=b + 1)
+    g = jraph.GraphsTuple(nodes=None, edges=None, senders=senders, receivers=receivers, globals=None,
+                          n_node=n_node, n_edge=n_edge)
+    return StarGraph(g, weight)
+
+
+def gcn_propagate(g: StarGraph, hw: Array) -> Array:
+    """D^-1/2 (A+I) D^-1/2 applied to node features hw [V, F] by segment sums over edges."""
+    s, r, w = g.graph.senders, g.graph.receivers, g.edge_weight
+    v = hw.shape[0]
+    deg = jax.ops.segment_sum(w, r, num_segments=v)
+    inv = jnp.where(deg > 0, jax.lax.rsqrt(jnp.maximum(deg, 1e-12)), 0.0)
+    msg = hw[s] * (w * inv[s] * inv[r])[:, None]
+    return jax.ops.segment_sum(msg, r, num_segments=v)
+
+
+def fully_connected_propagate(hw: Array, node_scene: Array, node_mask: Array, n_scenes: int) -> Array:
+    """The same operator for fully connected scene graphs with self loops: a per-scene mean."""
+    m = node_mask.astype(hw.dtype)
+    tot = jax.ops.segment_sum(hw * m[:, None], node_scene, num_segments=n_scenes + 1)
+    cnt = jax.ops.segment_sum(m, node_scene, num_segments=n_scenes + 1)
+    mean = tot / jnp.maximum(cnt, 1.0)[:, None]
+    return jnp.where(node_mask[:, None], mean[node_scene], 0.0)
+
+
+class GCN(nn.Module):
+    """`layers` graph convolutions of `width`, ReLU between them (none after the last).
+
+    Nodes: targets [B, F] then neighbours [N, F]. Returns the target nodes' outputs, x_info.
+    graph: "star" (the paper's) or "full" (fully connected scene graph).
+    """
+
+    layers: int = 2
+    width: int = 64
+    graph: str = "star"
+
+    @nn.compact
+    def __call__(self, target_enc: Array, nbr_enc: Array, sample_mask: Array, nbr_scene: Array,
+                 nbr_mask: Array) -> Array:
+        b, n = target_enc.shape[0], nbr_enc.shape[0]
+        h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
+        if self.graph == "star":
+            g = star_graph(sample_mask, nbr_scene, nbr_mask)
+            prop = lambda hw: gcn_propagate(g, hw)
+        elif self.graph == "full":
+            node_scene = jnp.concatenate([jnp.arange(b), jnp.where(nbr_mask, nbr_scene, b), jnp.array([b])])
+            node_mask = jnp.concatenate([sample_mask, nbr_mask, jnp.array([False])])
+            prop = lambda hw: fully_connected_propagate(hw, node_scene, node_mask, b)
+        else:
+            raise ValueError(f"unknown graph {self.graph!r}; valid: 'star', 'full'")
+        for i in range(self.layers):
+            h = prop(nn.Dense(self.width, use_bias=False, name=f"w{i}")(h))
+            if i < self.layers - 1:
+                h = nn.relu(h)
+        return h[:b]

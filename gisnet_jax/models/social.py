@@ -1,0 +1,92 @@
+"""Social pooling over the 13 x 3 grid (Fig. 2, middle) and the baselines' variants.
+
+Neighbour encodings are scattered into their cells, zeros where no vehicle is; the
+convolutional social net (CS-LSTM's sizes: 3x3 conv with 64 channels, 3x1 conv with 16,
+(2, 1) max-pool) turns the grid into x_social. `FCSocial` (S-LSTM) flattens the same grid
+into a fully connected layer; `NonLocalAttention` (NLS-LSTM) attends from the target over
+the neighbours with segment sums.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from gisnet_jax.models.encoder import leaky_relu
+
+Array = jax.Array
+
+__all__ = ["social_grid", "ConvSocial", "FCSocial", "NonLocalAttention"]
+
+GRID_ROWS, GRID_COLS = 13, 3
+
+
+def social_grid(nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Array, n_scenes: int) -> Array:
+    """Scatters neighbour encodings [N, C] into grids [n_scenes, 13 rows, 3 columns, C].
+
+    Cell c = 13 * column + row. Padding neighbours (scene == n_scenes, mask False) land in a
+    dummy scene that is dropped.
+    """
+    c = nbr_enc.shape[-1]
+    vals = jnp.where(nbr_mask[:, None], nbr_enc, 0.0)
+    grid = jnp.zeros((n_scenes + 1, GRID_COLS * GRID_ROWS, c), nbr_enc.dtype)
+    grid = grid.at[nbr_scene, nbr_cell].add(vals)  # cells hold at most one vehicle
+    grid = grid[:n_scenes].reshape(n_scenes, GRID_COLS, GRID_ROWS, c)
+    return jnp.transpose(grid, (0, 2, 1, 3))  # NHWC: rows as height, columns as width
+
+
+class ConvSocial(nn.Module):
+    """Conv social pooling: [B, 13, 3, C] -> x_social [B, 5 * conv2] (80 by default)."""
+
+    conv1: int = 64
+    conv2: int = 16
+
+    @nn.compact
+    def __call__(self, grid: Array) -> Array:
+        x = leaky_relu(nn.Conv(self.conv1, (3, 3), padding="VALID", name="conv3x3")(grid))  # 11 x 1
+        x = leaky_relu(nn.Conv(self.conv2, (3, 1), padding="VALID", name="conv3x1")(x))  # 9 x 1
+        x = nn.max_pool(x, (2, 1), strides=(2, 1), padding=((1, 1), (0, 0)))  # 5 x 1
+        return x.reshape(x.shape[0], -1)
+
+
+class FCSocial(nn.Module):
+    """S-LSTM-style pooling: the flattened grid through one fully connected layer."""
+
+    out_dim: int = 80
+
+    @nn.compact
+    def __call__(self, grid: Array) -> Array:
+        return leaky_relu(nn.Dense(self.out_dim, name="pool")(grid.reshape(grid.shape[0], -1)))
+
+
+class NonLocalAttention(nn.Module):
+    """Multi-head attention of each target over its neighbours (NLS-LSTM).
+
+    Keys and values see the neighbour's encoding plus an embedding of its grid cell.
+    Softmax over a scene's neighbours uses segment max / sum; a scene without neighbours
+    gets zeros.
+    """
+
+    heads: int = 4
+    head_dim: int = 16
+    out_dim: int = 80
+
+    @nn.compact
+    def __call__(self, target_enc: Array, nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Array) -> Array:
+        b = target_enc.shape[0]
+        h, d = self.heads, self.head_dim
+        pos = nn.Embed(GRID_ROWS * GRID_COLS, nbr_enc.shape[-1], name="cell_embed")(nbr_cell)
+        kv_in = nbr_enc + pos
+        q = nn.Dense(h * d, name="query")(target_enc).reshape(b, h, d)
+        k = nn.Dense(h * d, name="key")(kv_in).reshape(-1, h, d)
+        v = nn.Dense(h * d, name="value")(kv_in).reshape(-1, h, d)
+        q_pad = jnp.concatenate([q, jnp.zeros((1, h, d), q.dtype)])
+        scores = jnp.sum(q_pad[nbr_scene] * k, -1) / jnp.sqrt(d)  # [N, h]
+        scores = jnp.where(nbr_mask[:, None], scores, -1e30)
+        smax = jax.ops.segment_max(scores, nbr_scene, num_segments=b + 1)
+        w = jnp.where(nbr_mask[:, None], jnp.exp(scores - smax[nbr_scene]), 0.0)
+        z = jax.ops.segment_sum(w, nbr_scene, num_segments=b + 1)
+        w = w / jnp.maximum(z[nbr_scene], 1e-30)
+        out = jax.ops.segment_sum(w[..., None] * v, nbr_scene, num_segments=b + 1)[:b]
+        return leaky_relu(nn.Dense(self.out_dim, name="out")(out.reshape(b, h * d)))

@@ -1,0 +1,400 @@
+"""Training: one jitted train step, the loop, orbax checkpoints with resume, and Table I output.
+
+`train_and_evaluate(config, workdir)` is the whole job of ``python -m experiments.train_ngsim``:
+prepare the data (the synthetic default when no data is given), train with validation and
+early stopping, keep the latest and best checkpoints, then score the best one on the test
+split and write ``results.json``, ``rmse_table.md`` and the test predictions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+
+from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch, nbr_budget, plan_batches
+from gisnet_jax.data.cache import prepare
+from gisnet_jax.data.errors import GisnetError, write_atomic_text
+from gisnet_jax.data.protocol import ProtocolOptions
+from gisnet_jax.data.synthetic import make_synthetic
+from gisnet_jax.evaluate import (FT_TO_M, HORIZONS_S, evaluate_split, make_eval_step, rmse_table_md, write_json)
+from gisnet_jax.models.factory import create_model, is_trainable, model_config
+
+__all__ = ["TrainConfig", "TrainState", "ConfigMismatchError", "TrainingDivergedError", "train_and_evaluate",
+           "make_train_step", "load_data", "build_model", "init_state", "default_cache_root"]
+
+
+class ConfigMismatchError(GisnetError):
+    """The workdir holds a run with other options."""
+
+
+class TrainingDivergedError(GisnetError):
+    """The loss became NaN or Inf."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every option of a training run; written to ``config.json`` in the workdir."""
+
+    model: str = "gisnet"
+    # ablation switches (None: the named model's own setting)
+    use_traj: bool | None = None
+    social: str | None = None
+    use_info: bool | None = None
+    gcn_layers: int | None = None
+    gcn_width: int | None = None
+    graph: str | None = None
+    decoder: str | None = None
+    dropout: float | None = None
+    batch_norm: bool | None = None
+    # data
+    data_dir: str | None = None  # None: the embedded synthetic default
+    synthetic_minutes: float = 10.0
+    synthetic_seed: int = 0
+    neighbours_all_splits: bool = False
+    merge_us101_lanes: bool = True
+    # optimisation
+    batch_size: int = 128
+    lr: float = 1e-3
+    clip_norm: float = 10.0
+    seed: int = 0
+    max_steps: int | None = 2000
+    epochs: float | None = None
+    eval_every: int = 250
+    eval_batches: int = 40  # validation batches per evaluation (the full split at the end)
+    patience: int = 6  # evaluations without improvement before early stopping
+    keep_checkpoints: int = 3
+
+    def model_overrides(self) -> dict:
+        keys = ("use_traj", "social", "use_info", "gcn_layers", "gcn_width", "graph", "decoder", "dropout",
+                "batch_norm")
+        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+
+    def protocol(self) -> ProtocolOptions:
+        return ProtocolOptions(neighbours_all_splits=self.neighbours_all_splits,
+                               merge_us101_lanes=self.merge_us101_lanes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array  # raw uint32[2] key; per-step keys are fold_in(rng, step)
+
+
+def default_cache_root() -> Path:
+    return Path(os.environ.get("GISNET_CACHE", Path.home() / ".cache" / "gisnet_jax"))
+
+
+def load_data(config: TrainConfig, log=print):
+    """Prepared data of the run: `config.data_dir`, or the synthetic default (generated once)."""
+    if config.data_dir:
+        src = Path(config.data_dir).expanduser()
+        cache = default_cache_root() / "prepared" / (src.resolve().name or "data")
+        data_desc = str(src)
+    else:
+        tag = f"synthetic-us101-{config.synthetic_minutes:g}min-seed{config.synthetic_seed}"
+        src = default_cache_root() / tag / "raw"
+        if not (src / "trajectories-0750am-0805am.txt").exists():
+            log(f"generating the synthetic default ({config.synthetic_minutes:g} simulated minutes) into {src}")
+            make_synthetic(src, minutes=config.synthetic_minutes, seed=config.synthetic_seed)
+        cache = src.parent / "prepared"
+        data_desc = f"synthetic US-101-like traffic ({config.synthetic_minutes:g} min, seed {config.synthetic_seed})"
+    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.batch_size, log=log)
+    return prep, manifest, data_desc
+
+
+def build_model(config: TrainConfig):
+    mcfg = model_config(config.model, **config.model_overrides())
+    return mcfg, create_model(mcfg)
+
+
+def batch_spec(prep, batch_size: int) -> BatchSpec:
+    return BatchSpec(batch_size, nbr_budget(prep.nbr_counts(), batch_size))
+
+
+def init_state(model, tx, example_batch, seed: int) -> TrainState:
+    rng = jax.random.PRNGKey(seed)
+    p_rng, d_rng = jax.random.split(rng)
+    variables = model.init({"params": p_rng, "dropout": d_rng}, example_batch, train=False)
+    params = variables.get("params", {})
+    return TrainState(step=jnp.array(0, jnp.int32), params=params, batch_stats=variables.get("batch_stats", {}),
+                      opt_state=tx.init(params), rng=jax.random.fold_in(rng, 1))
+
+
+def masked_mse(pred, batch):
+    """Mean squared error (ft^2) over valid future steps of real scenes."""
+    mask = batch.fut_mask & batch.sample_mask[:, None]
+    err = jnp.sum((pred - batch.fut) ** 2, -1)
+    return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def make_train_step(model, tx):
+    """train_step(state, batch) -> (state, metrics); jitted, donating the state."""
+
+    def train_step(state: TrainState, batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+
+        def loss_fn(params):
+            variables = {"params": params, "batch_stats": state.batch_stats}
+            pred, updates = model.apply(variables, batch, train=True, rngs={"dropout": rng},
+                                        mutable=["batch_stats"])
+            return masked_mse(pred, batch), updates.get("batch_stats", state.batch_stats)
+
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.global_norm(grads)}
+        return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state), metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_optimizer(config: TrainConfig):
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.lr))
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": sys.version.split()[0]}
+    for p in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy", "pandas", "jraph", "gisnet-jax"):
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _git_commit() -> str | None:
+    try:
+        here = Path(__file__).resolve().parent
+        r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        return r.stdout.strip() or None if r.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def check_workdir_config(workdir: Path, config: TrainConfig) -> bool:
+    """True when resuming; raises ConfigMismatchError when the workdir's run had other options."""
+    path = workdir / "config.json"
+    if not path.exists():
+        return False
+    old = json.loads(path.read_text()).get("config", {})
+    new = config.to_dict()
+    diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    if diff:
+        desc = "; ".join(f"--{k.replace('_', '-')}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff)
+        raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
+                                  "or the same options to resume")
+    return True
+
+
+class _Checkpoints:
+    """Latest few checkpoints plus the best by validation RMSE, each with its loop position."""
+
+    def __init__(self, workdir: Path, keep: int):
+        opts = lambda n: ocp.CheckpointManagerOptions(max_to_keep=n, create=True)
+        self.latest = ocp.CheckpointManager((workdir / "checkpoints" / "latest").absolute(), options=opts(keep),
+                                            item_names=("state", "meta"))
+        self.best = ocp.CheckpointManager((workdir / "checkpoints" / "best").absolute(), options=opts(1),
+                                          item_names=("state", "meta"))
+
+    def save(self, mgr, step: int, state: TrainState, meta: dict):
+        mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+
+    def restore(self, mgr, abstract_state, step: int | None = None):
+        step = mgr.latest_step() if step is None else step
+        if step is None:
+            return None, None
+        r = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
+                                                      meta=ocp.args.JsonRestore()))
+        return r["state"], r["meta"]
+
+    def wait(self):
+        self.latest.wait_until_finished()
+        self.best.wait_until_finished()
+
+    def close(self):
+        self.latest.close()
+        self.best.close()
+
+
+def _total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
+    if config.max_steps is not None:
+        return int(config.max_steps)
+    return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
+
+
+def _log_jsonl(path: Path, rec: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True) -> dict:
+    """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict."""
+    t_start = time.perf_counter()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    resuming = check_workdir_config(workdir, config)
+    mcfg, model = build_model(config)
+    prep, manifest, data_desc = load_data(config, log=log)
+    spec = batch_spec(prep, config.batch_size)
+    train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
+    if len(train_idx) == 0 or len(test_idx) == 0:
+        raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
+    if not resuming:
+        write_atomic_text(workdir / "config.json", json.dumps(
+            {"config": config.to_dict(), "model_config": dataclasses.asdict(mcfg), "versions": _versions(),
+             "git_commit": _git_commit(), "data": data_desc, "batch_spec": dataclasses.asdict(spec)}, indent=2))
+    tx = make_optimizer(config)
+    example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
+    state = init_state(model, tx, example, config.seed)
+    eval_step = make_eval_step(model)
+    ckpt = _Checkpoints(workdir, config.keep_checkpoints)
+    metrics_path = workdir / "metrics.jsonl"
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+    log(f"model {config.model} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
+        f"{len(test_idx):,} test samples; batch {spec.batch_size}, neighbour budget {spec.nbr_budget}")
+    # The validation subset scored during training: a fixed, seeded sample of the split.
+    val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.batch_size])
+    best_step = None
+    if is_trainable(mcfg):
+        meta = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False}
+        if resuming:
+            restored, m = ckpt.restore(ckpt.latest, jax.eval_shape(lambda: state))
+            if restored is not None:
+                state, meta = restored, m
+                log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
+        state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_step, ckpt,
+                                  metrics_path, log, progress)
+        best_step = meta["best_step"]
+        if best_step is not None:
+            state, _ = ckpt.restore(ckpt.best, jax.eval_shape(lambda: state))
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    ckpt.close()
+    res = evaluate_split(eval_step, variables, prep, test_idx, spec, collect=True, progress=progress, desc="test")
+    np.savez(workdir / "predictions_test.npz", pred=res["pred"], fut=res["fut"], mask=res["mask"],
+             sample_index=res["sample_index"])
+    options = {**config.protocol().to_dict(), **config.model_overrides()}
+    results = {"model": config.model, "split": "test", "horizons_s": list(HORIZONS_S),
+               "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
+               "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
+               "n_test": res["n"], "data": data_desc, "options": options, "variant": variant_name(config),
+               "train_steps": int(state.step) if is_trainable(mcfg) else 0, "best_step": best_step,
+               "seconds": round(time.perf_counter() - t_start, 1)}
+    write_json(workdir / "results.json", results)
+    write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, options))
+    return results
+
+
+def variant_name(config: TrainConfig) -> str:
+    o = config.model_overrides()
+    return config.model + "".join(f"+{k}={v}" for k, v in sorted(o.items()))
+
+
+def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_step, ckpt, metrics_path, log,
+                progress):
+    train_step = make_train_step(model, tx)
+    counts = prep.nbr_counts()
+    plans: dict[int, list] = {}
+
+    def plan(epoch):
+        if epoch not in plans:
+            plans.clear()
+            plans[epoch] = plan_batches(counts, epoch_order(train_idx, config.seed, epoch, True), spec)
+        return plans[epoch]
+
+    total = _total_steps(config, len(plan(0)))
+    step = int(state.step)
+    if meta.get("stopped") or step >= total:
+        return state, meta
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, initial=step, unit="step", desc=f"train {config.model}", dynamic_ncols=True)
+    t_last, s_last = time.perf_counter(), step
+    loss_window = []
+    try:
+        while step < total:
+            p = plan(meta["epoch"])
+            if meta["batch"] >= len(p):
+                meta["epoch"], meta["batch"] = meta["epoch"] + 1, 0
+                continue
+            batch = make_batch(prep, p[meta["batch"]], spec)
+            state, m = train_step(state, batch)
+            meta["batch"] += 1
+            step += 1
+            loss_window.append(m["loss"])
+            if step % 25 == 0 or step == total or step % config.eval_every == 0:
+                losses = np.asarray(jax.device_get(loss_window))
+                loss_window = []
+                if not np.all(np.isfinite(losses)):
+                    raise TrainingDivergedError(
+                        f"the loss became {losses[~np.isfinite(losses)][0]} at or before step {step}; the last good "
+                        f"checkpoint in {ckpt.latest.directory} is intact. Try a lower --lr")
+                now = time.perf_counter()
+                sps = (step - s_last) / max(now - t_last, 1e-9)
+                t_last, s_last = now, step
+                rec = {"step": step, "epoch": meta["epoch"], "loss_ft2": float(losses.mean()),
+                       "train_rmse_m": float(np.sqrt(losses.mean()) * FT_TO_M), "steps_per_s": round(sps, 2)}
+                if bar is not None:
+                    bar.update(step - bar.n)
+                    bar.set_postfix(epoch=meta["epoch"], loss=f"{rec['loss_ft2']:.2f}", rmse_m=f"{rec['train_rmse_m']:.3f}",
+                                    sps=f"{sps:.1f}")
+                if step % config.eval_every == 0 or step == total:
+                    variables = {"params": state.params, "batch_stats": state.batch_stats}
+                    val = evaluate_split(eval_step, variables, prep, val_sub, spec)
+                    v = float(np.mean(val["rmse_m"]))
+                    rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]], val_mean_rmse_m=round(v, 4))
+                    improved = meta["best_val"] is None or v < meta["best_val"]
+                    if improved:
+                        meta.update(best_val=v, best_step=step, bad_evals=0)
+                    else:
+                        meta["bad_evals"] += 1
+                    finite = all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(state.params))
+                    if not finite:
+                        raise TrainingDivergedError(
+                            f"the parameters became NaN or Inf at step {step}; the last good checkpoint in "
+                            f"{ckpt.latest.directory} is intact. Try a lower --lr")
+                    stop = meta["bad_evals"] >= config.patience
+                    meta["stopped"] = stop
+                    ckpt.save(ckpt.latest, step, state, dict(meta))
+                    if improved:
+                        ckpt.save(ckpt.best, step, state, dict(meta))
+                    ckpt.wait()
+                    if bar is None:
+                        log(f"step {step}/{total}: loss {rec['loss_ft2']:.2f} ft^2, val mean RMSE {v:.3f} m")
+                    else:
+                        bar.write(f"step {step}/{total}: train RMSE {rec['train_rmse_m']:.3f} m, "
+                                  f"val RMSE {' '.join(f'{x:.2f}' for x in val['rmse_m'])} m"
+                                  + (" (best)" if improved else ""))
+                    if stop:
+                        _log_jsonl(metrics_path, rec)
+                        log(f"early stopping at step {step}: no validation improvement in {config.patience} evaluations")
+                        break
+                _log_jsonl(metrics_path, rec)
+    finally:
+        if bar is not None:
+            bar.close()
+        ckpt.wait()
+    return state, meta
