@@ -74,7 +74,8 @@ class TrainConfig:
     max_steps: int | None = 2000
     epochs: float | None = None
     eval_every: int = 250
-    eval_batches: int = 40  # validation batches per evaluation (the full split at the end)
+    eval_batches: int = 10  # validation batches (of eval_batch_size) per evaluation during training
+    eval_batch_size: int = 512
     patience: int = 6  # evaluations without improvement before early stopping
     keep_checkpoints: int = 3
 
@@ -249,8 +250,12 @@ def _log_jsonl(path: Path, rec: dict) -> None:
         f.write(json.dumps(rec) + "\n")
 
 
-def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True) -> dict:
-    """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict."""
+def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True,
+                       on_step=None) -> dict:
+    """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict.
+
+    `on_step(step, metrics)`, if given, is called after every training step.
+    """
     t_start = time.perf_counter()
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -258,6 +263,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     mcfg, model = build_model(config)
     prep, manifest, data_desc = load_data(config, log=log)
     spec = batch_spec(prep, config.batch_size)
+    eval_spec = batch_spec(prep, config.eval_batch_size)
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     if len(train_idx) == 0 or len(test_idx) == 0:
         raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
@@ -275,7 +281,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     log(f"model {config.model} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
         f"{len(test_idx):,} test samples; batch {spec.batch_size}, neighbour budget {spec.nbr_budget}")
     # The validation subset scored during training: a fixed, seeded sample of the split.
-    val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.batch_size])
+    val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.eval_batch_size])
     best_step = None
     if is_trainable(mcfg):
         meta = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False}
@@ -284,14 +290,15 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
             if restored is not None:
                 state, meta = restored, m
                 log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
-        state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_step, ckpt,
-                                  metrics_path, log, progress)
+        state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec,
+                                  eval_step, ckpt, metrics_path, log, progress, on_step)
         best_step = meta["best_step"]
         if best_step is not None:
             state, _ = ckpt.restore(ckpt.best, jax.eval_shape(lambda: state))
     variables = {"params": state.params, "batch_stats": state.batch_stats}
     ckpt.close()
-    res = evaluate_split(eval_step, variables, prep, test_idx, spec, collect=True, progress=progress, desc="test")
+    res = evaluate_split(eval_step, variables, prep, test_idx, eval_spec, collect=True, progress=progress,
+                         desc="test")
     np.savez(workdir / "predictions_test.npz", pred=res["pred"], fut=res["fut"], mask=res["mask"],
              sample_index=res["sample_index"])
     options = {**config.protocol().to_dict(), **config.model_overrides()}
@@ -311,8 +318,8 @@ def variant_name(config: TrainConfig) -> str:
     return config.model + "".join(f"+{k}={v}" for k, v in sorted(o.items()))
 
 
-def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_step, ckpt, metrics_path, log,
-                progress):
+def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec, eval_step, ckpt,
+                metrics_path, log, progress, on_step):
     train_step = make_train_step(model, tx)
     counts = prep.nbr_counts()
     plans: dict[int, list] = {}
@@ -345,6 +352,8 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
             meta["batch"] += 1
             step += 1
             loss_window.append(m["loss"])
+            if on_step is not None:
+                on_step(step, m)
             if step % 25 == 0 or step == total or step % config.eval_every == 0:
                 losses = np.asarray(jax.device_get(loss_window))
                 loss_window = []
@@ -363,7 +372,7 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
                                     sps=f"{sps:.1f}")
                 if step % config.eval_every == 0 or step == total:
                     variables = {"params": state.params, "batch_stats": state.batch_stats}
-                    val = evaluate_split(eval_step, variables, prep, val_sub, spec)
+                    val = evaluate_split(eval_step, variables, prep, val_sub, eval_spec)
                     v = float(np.mean(val["rmse_m"]))
                     rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]], val_mean_rmse_m=round(v, 4))
                     improved = meta["best_val"] is None or v < meta["best_val"]

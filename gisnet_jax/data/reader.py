@@ -149,8 +149,8 @@ def find_data_files(path: str | Path, report: ReadReport | None = None) -> list[
 
 def _first_bad_numeric(path: Path, usecols, names, header, sep, line_offset):
     """Finds the first non-numeric value by re-reading the used columns as text."""
-    raw = pd.read_csv(path, sep=sep, header=header, usecols=usecols, dtype=str, engine="c" if sep == "," else None,
-                      keep_default_na=False, skip_blank_lines=True)
+    raw = pd.read_csv(path, sep=sep, header=header, usecols=usecols, dtype=str, keep_default_na=False,
+                      skip_blank_lines=True)
     raw.columns = names
     for c in names:
         vals = pd.to_numeric(raw[c], errors="coerce")
@@ -172,7 +172,9 @@ def _read_raw_text(path: Path) -> pd.DataFrame:
                                "(Vehicle_ID ... Time_Headway) of the raw NGSIM format")
     names = list(_RAW_USE)
     try:
-        df = pd.read_csv(path, sep=r"\s+", header=None, usecols=list(_RAW_USE.values()), dtype=np.float64)
+        # All 18 columns are parsed (as fast as a column subset here) so that a row with extra
+        # fields is an error rather than silently cut; only the used ones are kept.
+        df = pd.read_csv(path, sep=r"\s+", header=None, dtype=np.float64)[list(_RAW_USE.values())]
     except pd.errors.ParserError as e:
         m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
         if m:

@@ -1,0 +1,166 @@
+"""Benchmark: training and inference speed, data preparation rate, peak memory.
+
+    python -m experiments.bench --json bench.json
+    python -m experiments.bench --json bench.json --torch-python /path/to/torch-venv/bin/python
+
+Measures, on this machine:
+  train_samples_per_s        gisnet train steps, batch 128, 12 neighbours per scene
+  infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor
+  infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor
+  prepare_rows_per_s         reading + protocol + cache of synthetic NGSIM-size input
+                             (6 files of 15 simulated minutes; generated once, then reused)
+  prepare_peak_rss_mb        peak memory of that preparation (a child process)
+  peak_rss_mb                peak memory of this process
+With --torch-python it also runs the PyTorch eager reference in that interpreter, under the
+same conditions, and reports the ratios.
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gisnet_jax.cli import run_cli
+
+REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "bench" / "torch_reference.py"
+
+
+def synthetic_batch(batch: int, nbrs: int, seed: int = 0):
+    """Random tensors of the protocol's shapes, as the PyTorch reference makes them."""
+    from gisnet_jax.data.batching import Batch
+
+    rng = np.random.default_rng(seed)
+    n = batch * nbrs
+    cells = np.concatenate([np.sort(rng.permutation(39)[:nbrs]) for _ in range(batch)]).astype(np.int32)
+    return Batch(rng.normal(size=(batch, 16, 2)).astype(np.float32), rng.normal(size=(batch, 25, 2)).astype(np.float32),
+                 np.ones((batch, 25), bool), np.ones(batch, bool), rng.normal(size=(n, 16, 2)).astype(np.float32),
+                 cells, np.repeat(np.arange(batch), nbrs).astype(np.int32), np.ones(n, bool),
+                 np.arange(batch, dtype=np.int32))
+
+
+def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> float:
+    import jax
+
+    from gisnet_jax.models.factory import create_model, model_config
+    from gisnet_jax.train import TrainConfig, init_state, make_optimizer, make_train_step
+
+    b = synthetic_batch(batch, nbrs)
+    model = create_model(model_config(model_name))
+    tx = make_optimizer(TrainConfig())
+    state = init_state(model, tx, b, 0)
+    step = make_train_step(model, tx)
+    b = jax.device_put(b)
+    for _ in range(5):
+        state, m = step(state, b)
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, b)
+    jax.block_until_ready(m)
+    return steps * batch / (time.perf_counter() - t)
+
+
+def bench_infer(model_name: str, nbrs: int) -> dict:
+    import jax
+
+    from gisnet_jax.inference import Predictor
+    from gisnet_jax.models.factory import create_model, model_config
+
+    model = create_model(model_config(model_name))
+    b1 = synthetic_batch(1, nbrs, seed=1)
+    hist1 = b1.hist[0] - b1.hist[0, -1]
+    variables = model.init({"params": jax.random.PRNGKey(0)}, b1, train=False)
+    pred = Predictor(model, variables)
+    nbr1 = b1.nbr_hist * 10.0 + np.where((b1.nbr_cell // 13 == 1)[:, None, None], 0.0, 12.0)  # plausible feet
+    nbr1[:, -1, 1] = np.clip(nbr1[:, -1, 1], -80, 80)
+    for _ in range(20):
+        pred.predict_scene(hist1, nbr1, b1.nbr_cell)
+    lat = []
+    for _ in range(200):
+        t = time.perf_counter()
+        pred.predict_scene(hist1, nbr1, b1.nbr_cell)
+        lat.append(time.perf_counter() - t)
+    lat.sort()
+    bb = synthetic_batch(1024, nbrs, seed=2)
+    hist = bb.hist - bb.hist[:, -1:]
+    nbr = np.tile(nbr1, (1024, 1, 1))
+    pred.predict(hist, nbr, bb.nbr_cell, bb.nbr_scene)
+    t = time.perf_counter()
+    for _ in range(5):
+        pred.predict(hist, nbr, bb.nbr_cell, bb.nbr_scene)
+    return {"infer_latency_ms_p50": round(lat[len(lat) // 2] * 1e3, 3),
+            "infer_latency_ms_p99": round(lat[int(len(lat) * 0.99)] * 1e3, 3),
+            "infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1)}
+
+
+def bench_prepare(files: int, minutes: float) -> dict:
+    from gisnet_jax.data.synthetic import PERIOD_FILES, make_synthetic
+    from gisnet_jax.train import default_cache_root
+
+    raw = default_cache_root() / f"bench-raw-{files}x{minutes:g}min"
+    if not all((raw / PERIOD_FILES[i]).exists() for i in range(files)):
+        print(f"generating {files} synthetic file(s) of {minutes:g} min into {raw} (once)", flush=True)
+        make_synthetic(raw, minutes=minutes, seed=0, files=files)
+    with tempfile.TemporaryDirectory() as out:
+        code = ("import json,resource,time,sys;from gisnet_jax.data.cache import prepare;t=time.perf_counter();"
+                f"_,m=prepare({str(raw)!r},{out!r},log=lambda *a:None);"
+                "print(json.dumps({'rows':m['summary']['rows_read'],'seconds':time.perf_counter()-t,"
+                "'samples':sum(m['summary']['samples'].values()),"
+                "'peak_mb':resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024}))")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    return {"prepare_rows": d["rows"], "prepare_samples": d["samples"], "prepare_seconds": round(d["seconds"], 2),
+            "prepare_rows_per_s": round(d["rows"] / d["seconds"]), "prepare_peak_rss_mb": round(d["peak_mb"])}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", help="write the figures to this file")
+    p.add_argument("--model", default="gisnet", choices=["gisnet", "cs_lstm"])
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--nbrs", type=int, default=12, help="neighbours per scene")
+    p.add_argument("--steps", type=int, default=30, help="timed training steps")
+    p.add_argument("--prepare-files", type=int, default=6, help="synthetic files for the preparation figure (0: skip)")
+    p.add_argument("--prepare-minutes", type=float, default=15.0)
+    p.add_argument("--torch-python", help="python of a venv with torch, to run the PyTorch reference side by side")
+    a = p.parse_args(argv)
+    import jax
+
+    out = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+           "jax": jax.__version__, "backend": jax.default_backend(), "model": a.model, "batch": a.batch,
+           "nbrs_per_scene": a.nbrs}
+    out["train_samples_per_s"] = round(bench_train(a.model, a.batch, a.nbrs, a.steps), 1)
+    print(f"train: {out['train_samples_per_s']} samples/s", flush=True)
+    out.update(bench_infer(a.model, a.nbrs))
+    print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
+          f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)
+    if a.prepare_files:
+        out.update(bench_prepare(a.prepare_files, a.prepare_minutes))
+        print(f"prepare: {out['prepare_rows']:,} rows in {out['prepare_seconds']} s "
+              f"({out['prepare_rows_per_s']:,} rows/s), peak {out['prepare_peak_rss_mb']} MB", flush=True)
+    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    if a.torch_python:
+        r = subprocess.run([a.torch_python, str(REFERENCE), "--model", a.model, "--batch", str(a.batch),
+                            "--nbrs", str(a.nbrs), "--steps", str(a.steps)], capture_output=True, text=True, check=True)
+        ref = json.loads(r.stdout.strip().splitlines()[-1])
+        out["torch_reference"] = ref
+        out["speedup_vs_torch"] = {  # >1: this implementation is faster
+            "train_samples_per_s": round(out["train_samples_per_s"] / ref["train_samples_per_s"], 2),
+            "infer_latency_ms_p50": round(ref["infer_latency_ms_p50"] / out["infer_latency_ms_p50"], 2),
+            "infer_samples_per_s_b1024": round(out["infer_samples_per_s_b1024"] / ref["infer_samples_per_s_b1024"], 2),
+        }
+    print(json.dumps(out, indent=2))
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,184 @@
+"""A jitted CPU predictor for trained models.
+
+    from gisnet_jax.inference import load_predictor
+    predictor = load_predictor("runs/gisnet-20261214-120000")
+    future = predictor.predict_scene(hist, nbr_hist, nbr_cell)    # [25, 2] feet
+
+Inputs follow the protocol's frame: feet, relative to the target's position at t (the last
+history point is (0, 0)), x lateral (positive to the right, towards higher lane ids), y
+longitudinal; 16 points at 5 Hz. Neighbours come with their grid cell 0..38
+(13 * column + row; columns left, own, right lane; rows of 15 ft from -90 ft).
+
+Batches are padded up to fixed buckets of scenes and neighbour slots, so a new batch size
+compiles only when it opens a new bucket.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from gisnet_jax.data.batching import Batch
+from gisnet_jax.data.errors import GisnetError
+from gisnet_jax.data.protocol import N_CELLS, T_FUT, T_HIST
+
+__all__ = ["Predictor", "load_predictor", "PredictorInputError"]
+
+SCENE_BUCKETS = (1, 8, 32, 128, 512, 1024)
+
+
+class PredictorInputError(GisnetError):
+    """Input to `Predictor.predict` that does not match the expected shapes, dtype or units."""
+
+
+def _bucket(n: int, buckets) -> int:
+    for b in buckets:
+        if n <= b:
+            return b
+    top = buckets[-1]
+    return int(np.ceil(n / top) * top)
+
+
+def _nbr_bucket(n: int) -> int:
+    return max(N_CELLS + 1, 1 << int(np.ceil(np.log2(max(n, 1)))))
+
+
+class Predictor:
+    """Wraps a model and its variables; `predict` runs a jitted function on the CPU."""
+
+    def __init__(self, model, variables, model_config=None):
+        self.model, self.model_config = model, model_config
+        self.device = jax.devices("cpu")[0]
+        self.variables = jax.device_put(variables, self.device)
+        self._fn = jax.jit(lambda v, b: model.apply(v, b, train=False))
+        self.compiled_shapes: set = set()
+
+    # -- validation ---------------------------------------------------------------------
+    @staticmethod
+    def _array(name, a, shape_tail, ndim):
+        a = np.asarray(a)
+        if a.dtype.kind not in "fiu":
+            raise PredictorInputError(f"{name}: dtype {a.dtype}, expected a float array")
+        if a.ndim != ndim or tuple(a.shape[1:]) != shape_tail:
+            raise PredictorInputError(f"{name}: shape {a.shape}, expected [n, {', '.join(map(str, shape_tail))}]")
+        if not np.all(np.isfinite(a)):
+            raise PredictorInputError(f"{name}: NaN or Inf values")
+        return a.astype(np.float32)
+
+    def _validate(self, hist, nbr_hist, nbr_cell, nbr_scene):
+        hist = self._array("hist", hist, (T_HIST, 2), 3)
+        if np.abs(hist[:, -1]).max(initial=0.0) > 1e-3:
+            raise PredictorInputError("hist: the last point must be (0, 0): positions are relative to the target's "
+                                      "position at t")
+        span = np.abs(hist[:, 0, 1]).max(initial=0.0)
+        if span > 500.0:
+            raise PredictorInputError(f"hist: the target moved {span:.0f} ft in 3 s; expected feet relative to its "
+                                      "position at t (at most about 400 ft)")
+        n = 0 if nbr_hist is None else len(nbr_hist)
+        if n == 0:
+            e = np.zeros((0, T_HIST, 2), np.float32)
+            return hist, e, np.zeros(0, np.int32), np.zeros(0, np.int32)
+        nbr_hist = self._array("nbr_hist", nbr_hist, (T_HIST, 2), 3)
+        nbr_cell = np.asarray(nbr_cell)
+        if nbr_cell.shape != (n,) or nbr_cell.dtype.kind not in "iu":
+            raise PredictorInputError(f"nbr_cell: shape {nbr_cell.shape} dtype {nbr_cell.dtype}, expected [{n}] integers")
+        if nbr_cell.min() < 0 or nbr_cell.max() >= N_CELLS:
+            raise PredictorInputError(f"nbr_cell: values {nbr_cell.min()}..{nbr_cell.max()}, expected 0..{N_CELLS - 1}")
+        nbr_scene = np.zeros(n, np.int64) if nbr_scene is None else np.asarray(nbr_scene)
+        if nbr_scene.shape != (n,) or nbr_scene.dtype.kind not in "iu" or nbr_scene.min() < 0 \
+                or nbr_scene.max() >= len(hist):
+            raise PredictorInputError(f"nbr_scene: expected [{n}] integers in 0..{len(hist) - 1}")
+        key = nbr_scene.astype(np.int64) * N_CELLS + nbr_cell
+        if len(np.unique(key)) != n:
+            raise PredictorInputError("nbr_cell: two neighbours of one scene in the same cell")
+        # Units: side-lane neighbours sit about 12 ft to the side at t; in metres about 3.7.
+        side = (nbr_cell // 13) != 1
+        if side.sum() >= 3:
+            lateral = np.median(np.abs(nbr_hist[side, -1, 0]))
+            if lateral < 7.0:
+                raise PredictorInputError(f"nbr_hist: side-lane neighbours lie {lateral:.1f} units to the side; "
+                                          "this looks like metres, expected feet (lanes are about 12 ft wide)")
+        dy = nbr_hist[:, -1, 1]
+        if np.abs(dy).max() > 100.0:
+            raise PredictorInputError("nbr_hist: a neighbour lies more than 90 ft ahead or behind at t; grid "
+                                      "neighbours are within 90 ft (positions in feet relative to the target)")
+        return hist, nbr_hist, nbr_cell.astype(np.int32), nbr_scene.astype(np.int32)
+
+    # -- prediction ---------------------------------------------------------------------
+    def predict(self, hist, nbr_hist=None, nbr_cell=None, nbr_scene=None) -> np.ndarray:
+        """hist [B, 16, 2]; nbr_hist [N, 16, 2], nbr_cell [N], nbr_scene [N] (scene of each
+        neighbour, default 0) -> predicted future [B, 25, 2] in feet."""
+        hist, nbr_hist, nbr_cell, nbr_scene = self._validate(hist, nbr_hist, nbr_cell, nbr_scene)
+        b, n = len(hist), len(nbr_hist)
+        B, N = _bucket(b, SCENE_BUCKETS), _nbr_bucket(n)
+        batch = Batch(
+            hist=np.pad(hist, ((0, B - b), (0, 0), (0, 0))),
+            fut=np.zeros((B, T_FUT, 2), np.float32),
+            fut_mask=np.zeros((B, T_FUT), bool),
+            sample_mask=np.arange(B) < b,
+            nbr_hist=np.pad(nbr_hist, ((0, N - n), (0, 0), (0, 0))),
+            nbr_cell=np.pad(nbr_cell, (0, N - n)),
+            nbr_scene=np.concatenate([nbr_scene, np.full(N - n, B, np.int32)]),
+            nbr_mask=np.arange(N) < n,
+            sample_index=np.zeros(B, np.int32),
+        )
+        self.compiled_shapes.add((B, N))
+        out = self._fn(self.variables, jax.device_put(batch, self.device))
+        return np.asarray(out)[:b]
+
+    def predict_scene(self, hist, nbr_hist=None, nbr_cell=None) -> np.ndarray:
+        """One scene: hist [16, 2], nbr_hist [k, 16, 2], nbr_cell [k] -> [25, 2] feet."""
+        hist = np.asarray(hist)
+        if hist.shape != (T_HIST, 2):
+            raise PredictorInputError(f"hist: shape {hist.shape}, expected [{T_HIST}, 2]")
+        return self.predict(hist[None], nbr_hist, nbr_cell, None)[0]
+
+
+def _find_workdir(path: Path) -> Path:
+    for p in [path, *path.parents]:
+        if (p / "config.json").exists():
+            return p
+    raise GisnetError(f"{path}: no config.json here or above; expected a training workdir or a checkpoint in one")
+
+
+def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
+    """A predictor with the best checkpoint of a workdir (or the given checkpoint step folder)."""
+    import orbax.checkpoint as ocp
+
+    from gisnet_jax.models.factory import config_from_dict, create_model, is_trainable
+    from gisnet_jax.train import TrainConfig, init_state, make_optimizer
+
+    path = Path(workdir_or_checkpoint).expanduser().absolute()
+    if not path.exists():
+        raise GisnetError(f"{path}: no such workdir or checkpoint")
+    workdir = _find_workdir(path)
+    saved = json.loads((workdir / "config.json").read_text())
+    mcfg = config_from_dict(saved["model_config"])
+    model = create_model(mcfg)
+    dummy = Batch(np.zeros((1, T_HIST, 2), np.float32), np.zeros((1, T_FUT, 2), np.float32),
+                  np.zeros((1, T_FUT), bool), np.ones(1, bool), np.zeros((N_CELLS + 1, T_HIST, 2), np.float32),
+                  np.zeros(N_CELLS + 1, np.int32), np.ones(N_CELLS + 1, np.int32), np.zeros(N_CELLS + 1, bool),
+                  np.zeros(1, np.int32))
+    tconf = TrainConfig(**{k: v for k, v in saved["config"].items() if k in TrainConfig.__dataclass_fields__})
+    state = init_state(model, make_optimizer(tconf), dummy, tconf.seed)
+    if is_trainable(mcfg):
+        if path == workdir:
+            ckdir = workdir / "checkpoints" / "best"
+            if not any(ckdir.glob("[0-9]*")):
+                ckdir = workdir / "checkpoints" / "latest"
+            mgr = ocp.CheckpointManager(ckdir.absolute(), item_names=("state", "meta"))
+            step = mgr.latest_step()
+        else:  # a step folder (or a manager folder) inside checkpoints/
+            mgr_dir = path.parent if path.name.isdigit() else path
+            mgr = ocp.CheckpointManager(mgr_dir.absolute(), item_names=("state", "meta"))
+            step = int(path.name) if path.name.isdigit() else mgr.latest_step()
+        if step is None:
+            raise GisnetError(f"{workdir}: no checkpoint saved yet")
+        restored = mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(jax.eval_shape(lambda: state))))
+        state = restored["state"]
+        mgr.close()
+    return Predictor(model, {"params": state.params, "batch_stats": state.batch_stats}, mcfg)

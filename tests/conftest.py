@@ -1,0 +1,43 @@
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+SHARED_NGSIM = Path(__file__).resolve().parents[1].parent / "shared" / "ngsim" / "us101_subset.csv.gz"
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory):
+    """Two short synthetic periods in the raw NGSIM format (US-101 07:50 and 08:05)."""
+    from gisnet_jax.data.synthetic import make_synthetic
+
+    d = tmp_path_factory.mktemp("synth")
+    make_synthetic(d, minutes=1.0, seed=3, files=2)
+    return d
+
+
+@pytest.fixture(scope="session")
+def prepared(synth_dir, tmp_path_factory):
+    from gisnet_jax.data.cache import prepare
+
+    prep, manifest = prepare(synth_dir, tmp_path_factory.mktemp("cache"), log=lambda *a: None)
+    return prep, manifest
+
+
+@pytest.fixture(autouse=True)
+def _cache_root(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("GISNET_CACHE", str(tmp_path_factory.getbasetemp() / "gisnet_cache"))
+
+
+def small_batch(prep, n=8, budget=None, split="train", offset=0):
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+
+    idx = prep.split_indices(split)
+    counts = prep.nbr_counts()[idx]
+    # scenes with neighbours first, so that the social and graph branches see data
+    idx = np.concatenate([idx[counts > 0], idx[counts == 0]])[offset:offset + n]
+    budget = budget or int(max(prep.nbr_counts()[idx].sum(), 1)) + 5
+    return make_batch(prep, idx, BatchSpec(n, budget))
