@@ -135,7 +135,8 @@ def batch_spec(prep, batch_size: int) -> BatchSpec:
 def init_state(model, tx, example_batch, seed: int) -> TrainState:
     rng = jax.random.PRNGKey(seed)
     p_rng, d_rng = jax.random.split(rng)
-    variables = model.init({"params": p_rng, "dropout": d_rng}, example_batch, train=False)
+    variables = jax.jit(lambda r, b: model.init(r, b, train=False))({"params": p_rng, "dropout": d_rng},
+                                                                     example_batch)
     params = variables.get("params", {})
     return TrainState(step=jnp.array(0, jnp.int32), params=params, batch_stats=variables.get("batch_stats", {}),
                       opt_state=tx.init(params), rng=jax.random.fold_in(rng, 1))
@@ -163,7 +164,7 @@ def make_train_step(model, tx):
         (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.global_norm(grads)}
+        metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
         return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state), metrics
 
     return jax.jit(train_step, donate_argnums=0)
@@ -407,3 +408,66 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
             bar.close()
         ckpt.wait()
     return state, meta
+
+
+def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, which: str = "best"):
+    """Model variables from the workdir's best (or latest) checkpoint."""
+    tx = make_optimizer(config)
+    state = init_state(model, tx, example_batch, config.seed)
+    ckpt = _Checkpoints(workdir, config.keep_checkpoints)
+    try:
+        mgr = ckpt.best if which == "best" and ckpt.best.latest_step() is not None else ckpt.latest
+        restored, meta = ckpt.restore(mgr, jax.eval_shape(lambda: state))
+    finally:
+        ckpt.close()
+    if restored is None:
+        raise GisnetError(f"{workdir}: no checkpoint saved yet")
+    return {"params": restored.params, "batch_stats": restored.batch_stats}, meta
+
+
+def load_run_config(workdir: Path) -> TrainConfig:
+    path = Path(workdir) / "config.json"
+    if not path.exists():
+        raise GisnetError(f"{workdir}: no config.json; expected the workdir of a training run")
+    saved = json.loads(path.read_text())["config"]
+    return TrainConfig(**{k: v for k, v in saved.items() if k in TrainConfig.__dataclass_fields__})
+
+
+def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: str = "test",
+                     out: str | Path | None = None, log=print, progress: bool = True) -> tuple[dict, Path]:
+    """Scores the best checkpoint of `workdir` on a split of its own data or of `data_dir`.
+
+    Writes a JSON of results.json's form to `out` (default eval-<data>-<split>.json in the
+    workdir); never touches the training run's results.json.
+    """
+    workdir = Path(workdir)
+    config = load_run_config(workdir)
+    if split not in ("train", "val", "test", "all"):
+        raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
+    data_config = dataclasses.replace(config, data_dir=data_dir) if data_dir else config
+    mcfg, model = build_model(config)
+    prep, _, data_desc = load_data(data_config, log=log)
+    spec = batch_spec(prep, config.eval_batch_size)
+    idx = prep.split_indices(split)
+    if len(idx) == 0:
+        raise GisnetError(f"the {split} split of {data_desc} holds no samples")
+    example = next(iterate_batches(prep, idx[:1], spec, shuffle=False))
+    if is_trainable(mcfg):
+        variables, _ = restore_variables(workdir, model, config, example)
+    else:
+        variables = {}
+    res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
+    options = {**data_config.protocol().to_dict(), **config.model_overrides()}
+    result = {"model": config.model, "split": split, "horizons_s": list(HORIZONS_S),
+              "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
+              "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
+              "n_test": res["n"], "data": data_desc, "options": options, "variant": variant_name(config),
+              "workdir": str(workdir)}
+    if out is None:
+        tag = Path(data_dir).expanduser().name if data_dir else "own"
+        out = workdir / f"eval-{tag}-{split}.json"
+    out = Path(out)
+    if out.resolve() == (workdir / "results.json").resolve():
+        raise GisnetError(f"{out}: refusing to overwrite the training run's results.json; choose another --out")
+    write_json(out, result)
+    return result, out

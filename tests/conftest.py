@@ -4,7 +4,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+# Tests compile many shapes: partly unrolled scans compile faster and compute the same
+# (tests/test_models.py checks that full unrolling gives the same outputs).
+os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
 
 SHARED_NGSIM = Path(__file__).resolve().parents[1].parent / "shared" / "ngsim" / "us101_subset.csv.gz"
 
@@ -15,7 +17,7 @@ def synth_dir(tmp_path_factory):
     from gisnet_jax.data.synthetic import make_synthetic
 
     d = tmp_path_factory.mktemp("synth")
-    make_synthetic(d, minutes=1.0, seed=3, files=2)
+    make_synthetic(d, minutes=0.6, seed=3, files=2)
     return d
 
 

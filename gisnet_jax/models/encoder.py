@@ -7,6 +7,8 @@ the work is proportional to the real neighbour count, not to 39 cells per scene.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
@@ -34,7 +36,14 @@ class LSTM(nn.Module):
         return jnp.swapaxes(hs, 0, 1), hs[-1]
 
 
-UNROLL = True  # short, fixed sequences: unrolled scans avoid XLA:CPU's per-iteration loop overhead
+def _unroll_setting():
+    """Scan unrolling: "full" (default) runs fastest on XLA:CPU for these short, fixed
+    sequences; a small integer (GISNET_LSTM_UNROLL=1) compiles about 2-3x faster."""
+    v = os.environ.get("GISNET_LSTM_UNROLL", "full")
+    return True if v == "full" else int(v)
+
+
+UNROLL = _unroll_setting()
 
 
 def _cell(z, c):

@@ -1,0 +1,33 @@
+"""Recomputes a run's RMSE from its best checkpoint, on its own data or on other data.
+
+    python -m experiments.evaluate --workdir runs/gisnet-...                      # its test split
+    python -m experiments.evaluate --workdir runs/gisnet-... --data-dir ~/ngsim/i80 --split all
+
+prints the Table I layout and writes a JSON of results.json's form to --out (default
+eval-<data>-<split>.json in the workdir). The training run's results.json is never touched.
+"""
+
+import argparse
+import sys
+
+from gisnet_jax.cli import run_cli
+from gisnet_jax.evaluate import rmse_table_md
+from gisnet_jax.train import evaluate_workdir
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True, help="a training run's folder")
+    p.add_argument("--data-dir", help="other NGSIM data to score (default: the run's own data)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
+                   help="split to score; 'all' scores every sample (default test)")
+    p.add_argument("--out", help="output JSON (default <workdir>/eval-<data>-<split>.json)")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    res, out = evaluate_workdir(a.workdir, a.data_dir, a.split, a.out, progress=not a.no_progress)
+    print(rmse_table_md([res], res["data"], res["options"]))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,104 @@
+"""Ablation sweeps: the baselines and GISNet's ablations under one data set, budget and seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from gisnet_jax.data.errors import GisnetError, write_atomic_text
+from gisnet_jax.evaluate import DISPLAY, PUBLISHED, write_json
+from gisnet_jax.train import TrainConfig, train_and_evaluate
+
+__all__ = ["VARIANTS", "run_ablation", "ablation_markdown"]
+
+# name -> (model, ablation switches)
+VARIANTS = {
+    "cv": ("cv", {}),
+    "v_lstm": ("v_lstm", {}),
+    "s_lstm": ("s_lstm", {}),
+    "cs_lstm": ("cs_lstm", {}),
+    "nls_lstm": ("nls_lstm", {}),
+    "gisnet": ("gisnet", {}),
+    "gisnet-no_traj": ("gisnet", {"use_traj": False}),
+    "gisnet-no_social": ("gisnet", {"social": "none"}),
+    "gisnet-no_info": ("gisnet", {"use_info": False}),
+    "gisnet-gcn1": ("gisnet", {"gcn_layers": 1}),
+    "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
+    "gisnet-full_graph": ("gisnet", {"graph": "full"}),
+    "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
+}
+DEFAULT_VARIANTS = ("cv", "v_lstm", "s_lstm", "cs_lstm", "nls_lstm", "gisnet", "gisnet-no_social", "gisnet-no_info",
+                    "gisnet-full_graph")
+
+
+def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), log=print,
+                 progress: bool = True) -> dict:
+    """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable)."""
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise GisnetError(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    runs = {}
+    for v in variants:
+        model, switches = VARIANTS[v]
+        for seed in seeds:
+            cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
+            wd = workdir / f"{v}-seed{seed}"
+            if (wd / "results.json").exists() and (wd / "config.json").exists() and \
+                    json.loads((wd / "config.json").read_text())["config"] == cfg.to_dict():
+                res = json.loads((wd / "results.json").read_text())
+                log(f"{v} seed {seed}: done before, reusing {wd}/results.json")
+            else:
+                log(f"{v} seed {seed}: training in {wd}")
+                res = train_and_evaluate(cfg, wd, log=log, progress=progress)
+            runs.setdefault(v, []).append(res)
+    summary = _summarise(runs)
+    data = next(iter(runs.values()))[0]["data"]
+    out = {"variants": summary, "seeds": list(seeds), "data": data,
+           "budget": {"max_steps": base.max_steps, "epochs": base.epochs, "batch_size": base.batch_size},
+           "options": next(iter(runs.values()))[0]["options"]}
+    write_json(workdir / "ablation.json", out)
+    write_atomic_text(workdir / "ablation.md", ablation_markdown(out))
+    return out
+
+
+def _improvement(ours, ref):
+    return [round(100.0 * (r - o) / r, 2) if r > 0 else None for o, r in zip(ours, ref)]
+
+
+def _summarise(runs: dict) -> dict:
+    out = {}
+    for v, rs in runs.items():
+        arr = np.array([r["rmse_m"] for r in rs])
+        out[v] = {"rmse_m_per_seed": arr.round(4).tolist(), "mean_rmse_m": arr.mean(0).round(4).tolist(),
+                  "std_rmse_m": arr.std(0).round(4).tolist(), "n_test": rs[0]["n_test"]}
+    for ref in ("cs_lstm", "cv"):
+        if ref in out:
+            for v in out:
+                out[v][f"improvement_vs_{ref}_pct"] = _improvement(out[v]["mean_rmse_m"], out[ref]["mean_rmse_m"])
+    return out
+
+
+def ablation_markdown(res: dict) -> str:
+    lines = [f"# Ablation: RMSE (m), mean ± std over seeds {res['seeds']}", "",
+             f"Data: {res['data']}; budget: {res['budget']}; options: {res['options']}.", "",
+             "| variant | 1 s | 2 s | 3 s | 4 s | 5 s | vs CS-LSTM (%) | vs CV (%) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for v, s in res["variants"].items():
+        cells = [f"{m:.2f} ± {d:.2f}" for m, d in zip(s["mean_rmse_m"], s["std_rmse_m"])]
+        imp = lambda k: " / ".join("-" if x is None else f"{x:+.1f}" for x in s.get(k, [])) or "n/a"
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | {imp('improvement_vs_cs_lstm_pct')} | "
+                     f"{imp('improvement_vs_cv_pct')} |")
+    lines += ["", "Improvement = (reference - variant) / reference per horizon, as the paper reports it "
+              "(positive: lower RMSE than the reference).", "",
+              "Published (paper's Table I, real NGSIM, not comparable with other data):", "",
+              "| model | 1 s | 2 s | 3 s | 4 s | 5 s |", "| --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {m} | " + " | ".join(f"{x:.2f}" for x in vals) + " |" for m, vals in PUBLISHED.items()]
+    return "\n".join(lines) + "\n"
+
+
+_ = DISPLAY  # names shared with the results tables

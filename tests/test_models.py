@@ -1,0 +1,269 @@
+"""The model blocks against the paper's equations, and the invariances batching must keep."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.data.batching import Batch
+from gisnet_jax.models import GCN, MODEL_NAMES, create_model, model_config
+from gisnet_jax.models.factory import is_trainable
+from gisnet_jax.train import TrainConfig, init_state, make_optimizer, make_train_step, masked_mse
+
+TRAINABLE = [m for m in MODEL_NAMES if m != "cv"]
+
+
+def _vars(model, batch, seed=0):
+    return model.init({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(1)}, batch, train=False)
+
+
+def _random_graph_batch(rng, b, max_k, feat=5):
+    ks = rng.integers(0, max_k + 1, size=b)
+    n = int(ks.sum()) + 3  # three padding slots
+    scene = np.full(n, b, np.int32)
+    scene[: ks.sum()] = np.repeat(np.arange(b), ks)
+    mask = np.arange(n) < ks.sum()
+    xt = rng.normal(size=(b, feat)).astype(np.float32)
+    xn = rng.normal(size=(n, feat)).astype(np.float32)
+    return ks, xt, xn, scene, mask
+
+
+def _dense_gcn(x, a_hat, weights):
+    d = a_hat.sum(1)
+    norm = a_hat / np.sqrt(np.outer(d, d))
+    h = x
+    for i, w in enumerate(weights):
+        h = norm @ h @ w
+        if i < len(weights) - 1:
+            h = np.maximum(h, 0.0)
+    return h
+
+
+@pytest.mark.parametrize("graph", ["star", "full"])
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_gcn_equals_dense_formula(graph, layers):
+    rng = np.random.default_rng(layers)
+    b = 6
+    ks, xt, xn, scene, mask = _random_graph_batch(rng, b, 9)
+    gcn = GCN(layers=layers, width=7, graph=graph)
+    v = gcn.init(jax.random.PRNGKey(0), xt, xn, np.ones(b, bool), scene, mask)
+    out = np.asarray(gcn.apply(v, xt, xn, np.ones(b, bool), scene, mask))
+    ws = [np.asarray(v["params"][f"w{i}"]["kernel"]) for i in range(layers)]
+    for s in range(b):
+        x = np.concatenate([xt[s:s + 1], xn[(scene == s) & mask]])
+        n = len(x)
+        if graph == "star":
+            a = np.zeros((n, n))
+            a[0, 1:] = a[1:, 0] = 1.0
+            a_hat = a + np.eye(n)
+        else:
+            a_hat = np.ones((n, n))
+        np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws)[0], rtol=2e-5, atol=2e-5)
+
+
+def _pad_batch(b: Batch, extra_nbrs: int, extra_scenes: int) -> Batch:
+    B = b.hist.shape[0]
+    B2 = B + extra_scenes
+    pad = lambda a, k, v=0: np.concatenate([a, np.full((k,) + a.shape[1:], v, a.dtype)])
+    scene = np.where(b.nbr_mask, b.nbr_scene, B2)
+    return Batch(pad(b.hist, extra_scenes, 3.0), pad(b.fut, extra_scenes, 7.0), pad(b.fut_mask, extra_scenes, True),
+                 pad(b.sample_mask, extra_scenes, False), pad(b.nbr_hist, extra_nbrs, 5.0),
+                 pad(b.nbr_cell, extra_nbrs, 4), pad(scene, extra_nbrs, B2), pad(b.nbr_mask, extra_nbrs, False),
+                 pad(b.sample_index, extra_scenes, -1))
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_padding_changes_no_output_and_no_gradient(name, prepared):
+    b = small_batch(prepared[0], 8)
+    bp = _pad_batch(b, 17, 5)
+    cfg = model_config(name) if name == "cv" else model_config(name, dropout=0.0)
+    model = create_model(cfg)
+    v = _vars(model, b)
+    f = jax.jit(lambda v, x: model.apply(v, x, train=False))
+    np.testing.assert_allclose(f(v, bp)[:8], f(v, b), rtol=1e-5, atol=1e-4)
+    if not is_trainable(cfg):
+        return
+
+    # train mode: batch statistics over real scenes only
+    def loss(p, x):
+        pred = model.apply({**v, "params": p}, x, train=True, mutable=["batch_stats"])[0]
+        return masked_mse(pred, x), pred
+
+    g = jax.jit(jax.grad(loss, has_aux=True))
+    (ga, pa), (gb, pb) = g(v["params"], b), g(v["params"], bp)
+    np.testing.assert_allclose(pb[:8], pa, rtol=1e-5, atol=1e-4)
+    scale = max(float(np.abs(x).max()) for x in jax.tree.leaves(ga))
+    for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        # the same sums in another order: float32 rounding only
+        np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-5 * scale)
+
+
+@pytest.mark.parametrize("name", ["gisnet", "cs_lstm", "s_lstm", "nls_lstm"])
+def test_neighbour_order_does_not_matter(name, prepared):
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config(name))
+    v = _vars(model, b)
+    perm = np.random.default_rng(0).permutation(len(b.nbr_cell))
+    bq = b._replace(nbr_hist=b.nbr_hist[perm], nbr_cell=b.nbr_cell[perm], nbr_scene=b.nbr_scene[perm],
+                    nbr_mask=b.nbr_mask[perm])
+    np.testing.assert_allclose(model.apply(v, bq), model.apply(v, b), rtol=1e-5, atol=1e-4)
+    if name == "gisnet":  # the GCN branch alone, too
+        gcn_out = lambda x: model.apply(v, x, capture_intermediates=lambda m, _: isinstance(m, GCN))[1]
+        ia = jax.tree.leaves(gcn_out(b))[0]
+        ib = jax.tree.leaves(gcn_out(bq))[0]
+        np.testing.assert_allclose(ia, ib, rtol=1e-5, atol=1e-5)
+    # and the social branch does see the cells: moving neighbours to other cells changes the output
+    if name != "gisnet":
+        moved = b._replace(nbr_cell=(b.nbr_cell + 13) % 39)
+        assert not np.allclose(model.apply(v, moved), model.apply(v, b), atol=1e-4)
+
+
+def _scene(b: Batch, s: int, budget: int = 39) -> Batch:
+    sel = np.flatnonzero(b.nbr_mask & (b.nbr_scene == s))
+    k = len(sel)
+    idx = np.r_[sel, np.zeros(budget - k, int)]
+    m = np.arange(budget) < k
+    return Batch(b.hist[s:s + 1], b.fut[s:s + 1], b.fut_mask[s:s + 1], b.sample_mask[s:s + 1],
+                 np.where(m[:, None, None], b.nbr_hist[idx], 0.0), np.where(m, b.nbr_cell[idx], 0).astype(np.int32),
+                 np.where(m, 0, 1).astype(np.int32), m, b.sample_index[s:s + 1])
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_batched_equals_vmap_and_loop_over_scenes(name, prepared):
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config(name))
+    v = _vars(model, b)
+    apply = jax.jit(lambda v, x: model.apply(v, x))
+    batched = np.asarray(apply(v, b))
+    scenes = [_scene(b, s) for s in range(8)]
+    loop = np.concatenate([np.asarray(apply(v, sc)) for sc in scenes])
+    stacked = jax.tree.map(lambda *xs: np.stack(xs), *scenes)
+    vmapped = np.asarray(jax.jit(jax.vmap(lambda sc: model.apply(v, sc)))(stacked))[:, 0]
+    np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(vmapped, loop, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_eager_equals_jit(name, prepared):
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config(name))
+    v = _vars(model, b)
+    with jax.disable_jit():
+        eager = np.asarray(model.apply(v, b))
+    np.testing.assert_allclose(jax.jit(lambda v, b: model.apply(v, b))(v, b), eager, rtol=1e-5, atol=1e-4)
+
+
+def test_second_batch_of_same_shapes_does_not_retrace(prepared):
+    prep = prepared[0]
+    b1, b2 = small_batch(prep, 8, budget=64), small_batch(prep, 8, budget=64, offset=8)
+    model = create_model("gisnet")
+    tx = make_optimizer(TrainConfig())
+    state = init_state(model, tx, b1, 0)
+    step = make_train_step(model, tx)
+    state, _ = step(state, b1)
+    state, _ = step(state, b2)
+    assert step._cache_size() == 1
+
+
+# Exact parameter counts of every named model at the default sizes.
+PARAM_COUNTS = {"cv": 0, "v_lstm": 109_762, "s_lstm": 350_642, "cs_lstm": 190_898, "nls_lstm": 171_058,
+                "gisnet": 231_986}
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_parameter_counts(name, prepared):
+    v = _vars(create_model(name), small_batch(prepared[0], 8))
+    assert sum(x.size for x in jax.tree.leaves(v.get("params", {}))) == PARAM_COUNTS[name]
+
+
+def test_ablation_switches_change_the_model(prepared):
+    b = small_batch(prepared[0], 8)
+    count = lambda **kw: sum(x.size for x in jax.tree.leaves(_vars(create_model(model_config("gisnet", **kw)),
+                                                                     b)["params"]))
+    base = count()
+    assert count(use_info=False) == PARAM_COUNTS["cs_lstm"]
+    assert count(gcn_layers=3) == base + 64 * 64
+    assert count(gcn_width=32) != base
+    assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 4 * 128 - 2 * 32  # x_traj, decoder input, BN
+    assert count(graph="full") == base and count(decoder="autoregressive") == base + 2 * 4 * 128 - 0
+    out = create_model(model_config("gisnet", graph="full")).apply(_vars(create_model(model_config(
+        "gisnet", graph="full")), b), b)
+    assert out.shape == (8, 25, 2)
+
+
+def test_unknown_names_list_the_valid_ones():
+    with pytest.raises(ValueError, match="valid models: cv, v_lstm, s_lstm, cs_lstm, nls_lstm, gisnet"):
+        model_config("transformer")
+    with pytest.raises(ValueError, match="valid: star, full"):
+        model_config("gisnet", graph="ring")
+
+
+def test_cv_is_exact_on_constant_velocity():
+    t = np.arange(-15, 26, dtype=np.float32)[None, :, None] * 0.2
+    vel = np.array([[[1.5, 60.0]], [[-0.5, 20.0]], [[0.0, 0.0]]], np.float32)
+    track = vel * t  # position 0 at t = 0
+    b = Batch(track[:, :16], track[:, 16:], np.ones((3, 25), bool), np.ones(3, bool), np.zeros((1, 16, 2), np.float32),
+              np.zeros(1, np.int32), np.full(1, 3, np.int32), np.zeros(1, bool), np.arange(3, dtype=np.int32))
+    out = create_model("cv").apply({}, b)
+    np.testing.assert_allclose(out, track[:, 16:], atol=1e-3)
+
+
+@pytest.mark.parametrize("name", TRAINABLE)
+def test_overfits_eight_scenes(name, prepared):
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config(name, dropout=0.0))
+    tx = optax.adam(1e-3)
+    state = init_state(model, tx, b, 0)
+    step = make_train_step(model, tx)
+    first = None
+    for i in range(400):
+        state, m = step(state, b)
+        assert np.isfinite(float(m["loss"])) and np.isfinite(float(m["grad_norm"]))
+        first = first if first is not None else float(m["loss"])
+    v = {"params": state.params, "batch_stats": state.batch_stats}
+    final = float(masked_mse(model.apply(v, b, train=False), b))
+    assert final < 0.1 * first, (first, final)
+
+
+def test_unrolled_and_looped_lstm_agree():
+    from gisnet_jax.models import encoder
+
+    rng = np.random.default_rng(0)
+    gx = jnp.asarray(rng.normal(size=(16, 9, 32)).astype(np.float32))
+    wh = jnp.asarray(rng.normal(size=(8, 32)).astype(np.float32) * 0.3)
+    h0 = jnp.zeros((9, 8))
+    w = jnp.asarray(rng.normal(size=(16, 9, 8)).astype(np.float32))
+    outs = []
+    for unroll in (1, True):
+        old, encoder.UNROLL = encoder.UNROLL, unroll
+        try:
+            f = lambda gx, wh: jnp.sum(encoder.lstm_time_major(gx, wh, h0) * w)
+            outs.append((jax.jit(f)(gx, wh), jax.jit(jax.grad(f, argnums=(0, 1)))(gx, wh)))
+        finally:
+            encoder.UNROLL = old
+    np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-5)
+    for a, b in zip(outs[0][1], outs[1][1]):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_custom_lstm_gradient_equals_autodiff():
+    from gisnet_jax.models import encoder
+
+    rng = np.random.default_rng(1)
+    gx = jnp.asarray(rng.normal(size=(5, 7, 16)).astype(np.float32))
+    wh = jnp.asarray(rng.normal(size=(4, 16)).astype(np.float32) * 0.5)
+    h0 = jnp.asarray(rng.normal(size=(7, 4)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(5, 7, 4)).astype(np.float32))
+
+    def plain(gx, wh, h0):
+        _, hs = jax.lax.scan(lambda c, g: encoder.lstm_step(c, g, wh), (h0, jnp.zeros_like(h0)), gx)
+        return hs
+
+    g1 = jax.grad(lambda *a: jnp.sum(encoder.lstm_time_major(*a) * w), argnums=(0, 1, 2))(gx, wh, h0)
+    g2 = jax.grad(lambda *a: jnp.sum(plain(*a) * w), argnums=(0, 1, 2))(gx, wh, h0)
+    for a, b in zip(g1, g2):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

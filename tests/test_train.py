@@ -1,0 +1,180 @@
+"""End to end: train -> checkpoint -> evaluate, resume, refusal, results, predictor."""
+
+import dataclasses
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.inference import PredictorInputError, load_predictor
+from gisnet_jax.train import (ConfigMismatchError, TrainConfig, TrainingDivergedError, evaluate_workdir,
+                              train_and_evaluate)
+
+
+def tiny(synth_dir, **kw):
+    base = dict(model="gisnet", data_dir=str(synth_dir), batch_size=16, max_steps=30, eval_every=10,
+                eval_batches=1, eval_batch_size=256, patience=100)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def run_a(synth_dir, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("run_a")
+    res = train_and_evaluate(tiny(synth_dir), wd, log=lambda *a: None, progress=False)
+    return wd, res
+
+
+def test_outputs_of_a_run(run_a):
+    wd, res = run_a
+    for f in ("config.json", "metrics.jsonl", "results.json", "rmse_table.md", "predictions_test.npz"):
+        assert (wd / f).exists(), f
+    cfg = json.loads((wd / "config.json").read_text())
+    assert cfg["config"]["lr"] == 1e-3 and "jax" in cfg["versions"] and "flax" in cfg["versions"]
+    saved = json.loads((wd / "results.json").read_text())
+    assert saved["model"] == "gisnet" and saved["split"] == "test" and saved["horizons_s"] == [1, 2, 3, 4, 5]
+    assert len(saved["rmse_m"]) == 5 and saved["n_test"] > 0 and "options" in saved and saved["data"]
+    recs = [json.loads(line) for line in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in recs if "val_rmse_m" in r] == [10, 20, 30]
+    assert sorted(p.name for p in (wd / "checkpoints" / "latest").iterdir() if p.name.isdigit()) == ["10", "20", "30"]
+    assert len([p for p in (wd / "checkpoints" / "best").iterdir() if p.name.isdigit()]) == 1
+
+
+def test_results_agree_with_rmse_by_hand(run_a):
+    wd, res = run_a
+    d = np.load(wd / "predictions_test.npz")
+    pred, fut, mask = d["pred"].astype(np.float64), d["fut"].astype(np.float64), d["mask"]
+    assert len(pred) == res["n_test"]
+    by_hand = []
+    for j in (4, 9, 14, 19, 24):
+        m = mask[:, j]
+        se = (pred[m, j, 0] - fut[m, j, 0]) ** 2 + (pred[m, j, 1] - fut[m, j, 1]) ** 2
+        by_hand.append(np.sqrt(se.sum() / m.sum()) * 0.3048)
+    saved = json.loads((wd / "results.json").read_text())
+    np.testing.assert_allclose(saved["rmse_m"], by_hand, atol=1e-4)
+    table = (wd / "rmse_table.md").read_text()
+    row = next(line for line in table.splitlines() if "this run" in line)
+    assert [float(x) for x in re.findall(r"\| (\d+\.\d\d)", row)] == [round(v, 2) for v in by_hand]
+    assert "published" in table and "| GISNet | published" in table
+
+
+def test_evaluate_recomputes_from_the_best_checkpoint(run_a, synth_dir, tmp_path):
+    wd, res = run_a
+    before = (wd / "results.json").read_text()
+    again, out = evaluate_workdir(wd, log=lambda *a: None, progress=False)
+    np.testing.assert_allclose(again["rmse_m"], res["rmse_m"], atol=1e-4)
+    assert out.name == "eval-own-test.json" and (wd / "results.json").read_text() == before
+    other = tmp_path / "other"
+    from gisnet_jax.data.synthetic import make_synthetic
+
+    make_synthetic(other, minutes=0.5, seed=99)
+    r = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--workdir", str(wd), "--data-dir", str(other),
+                        "--split", "all", "--no-progress"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    ev = json.loads((wd / "eval-other-all.json").read_text())
+    assert ev["split"] == "all" and ev["n_test"] > 0 and "this run" in r.stdout
+    assert (wd / "results.json").read_text() == before
+
+
+def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, tmp_path):
+    wd_a, res_a = run_a
+    wd_b = tmp_path / "b"
+
+    def die(step, metrics):
+        if step == 25:
+            raise KeyboardInterrupt  # killed between checkpoints 20 and 30
+
+    with pytest.raises(KeyboardInterrupt):
+        train_and_evaluate(tiny(synth_dir), wd_b, log=lambda *a: None, progress=False, on_step=die)
+    assert not (wd_b / "results.json").exists()
+    logs = []
+    res_b = train_and_evaluate(tiny(synth_dir), wd_b, log=logs.append, progress=False)
+    assert any("resuming from step 20" in str(m) for m in logs)
+    np.testing.assert_allclose(res_b["rmse_m_per_step"], res_a["rmse_m_per_step"], rtol=1e-5, atol=1e-5)
+    val = lambda wd: [r["val_rmse_m"] for r in map(json.loads, (wd / "metrics.jsonl").read_text().splitlines())
+                      if "val_rmse_m" in r]
+    np.testing.assert_allclose(val(wd_b)[-1], val(wd_a)[-1], rtol=1e-5)
+    pa, pb = np.load(wd_a / "predictions_test.npz")["pred"], np.load(wd_b / "predictions_test.npz")["pred"]
+    np.testing.assert_allclose(pb, pa, rtol=1e-4, atol=1e-3)
+
+
+def test_changed_config_is_refused(run_a, synth_dir):
+    wd, _ = run_a
+    with pytest.raises(ConfigMismatchError, match=r"--lr: 0.001 there, 0.01 now.*--seed: 0 there, 1 now"):
+        train_and_evaluate(tiny(synth_dir, lr=1e-2, seed=1), wd, log=lambda *a: None, progress=False)
+
+
+def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
+    wd = tmp_path / "nan"
+    cfg = tiny(synth_dir, lr=1e12, eval_every=1, max_steps=60)
+    with pytest.raises(TrainingDivergedError, match="NaN|nan|inf|Inf") as e:
+        train_and_evaluate(cfg, wd, log=lambda *a: None, progress=False)
+    assert "last good checkpoint" in str(e.value)
+    # every checkpoint left behind restores to finite parameters
+    from gisnet_jax.train import restore_variables, build_model
+
+    _, model = build_model(cfg)
+    import jax
+
+    variables, meta = restore_variables(wd, model, cfg, small_batch(_prep(synth_dir), 16), "latest")
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(variables["params"]))
+
+
+def _prep(synth_dir):
+    from gisnet_jax.train import load_data
+
+    return load_data(tiny(synth_dir), log=lambda *a: None)[0]
+
+
+def test_predictor_matches_training_forward_pass_and_checks_input(run_a, synth_dir):
+    wd, _ = run_a
+    pred = load_predictor(wd)
+    prep = _prep(synth_dir)
+    d = np.load(wd / "predictions_test.npz")
+    with_nbrs = np.flatnonzero(prep.nbr_counts()[d["sample_index"]] > 1)
+    rows = np.r_[with_nbrs[:3], 0, 1]
+    ids = d["sample_index"][rows]
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+
+    b = make_batch(prep, ids, BatchSpec(5, 200))
+    n = int(b.nbr_mask.sum())
+    out = pred.predict(b.hist, b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n])
+    np.testing.assert_allclose(out, d["pred"][rows], rtol=1e-5, atol=1e-3)
+    sel = b.nbr_scene[:n] == 0
+    one = pred.predict_scene(b.hist[0], b.nbr_hist[:n][sel], b.nbr_cell[:n][sel])
+    np.testing.assert_allclose(one, d["pred"][rows[0]], rtol=1e-5, atol=1e-3)
+    assert sel.sum() > 1
+    # batch sizes inside one bucket share a compilation
+    pred.predict(b.hist[:3])
+    pred.predict(b.hist[:5])
+    assert pred._fn._cache_size() <= 3
+    h, nh, nc = b.hist[0], b.nbr_hist[:n][sel], b.nbr_cell[:n][sel]
+    bad = [
+        (dict(hist=h[:10]), "hist: shape"),
+        (dict(hist=np.where(np.arange(16)[:, None] == 3, np.nan, h)), "NaN"),
+        (dict(hist=h + 5.0), r"last point must be \(0, 0\)"),
+        (dict(hist=h, nbr_hist=nh, nbr_cell=nc + 39), "expected 0..38"),
+        (dict(hist=h, nbr_hist=nh[:, :, :1], nbr_cell=nc), "nbr_hist: shape"),
+        (dict(hist=h.astype(str), nbr_hist=None, nbr_cell=None), "dtype"),
+    ]
+    for kw, msg in bad:
+        with pytest.raises(PredictorInputError, match=msg):
+            pred.predict_scene(**kw)
+
+    side = np.zeros((4, 16, 2), np.float32)
+    side[:, :, 0] = 3.6  # metres: a lane to the side is 3.6 m, not 12 ft
+    with pytest.raises(PredictorInputError, match="metres"):
+        pred.predict_scene(h, side, np.array([2, 5, 30, 33]))
+
+
+def test_help_documents_every_flag():
+    r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0
+    for flag in ("--data-dir", "--workdir", "--model", "--max-steps", "--epochs", "--batch-size", "--lr", "--seed",
+                 "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
+                 "--decoder"):
+        assert flag in r.stdout, flag
