@@ -62,7 +62,7 @@ class TrainConfig:
     batch_norm: bool | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
-    synthetic_minutes: float = 10.0
+    synthetic_minutes: float = 5.0
     synthetic_seed: int = 0
     neighbours_all_splits: bool = False
     merge_us101_lanes: bool = True
@@ -71,12 +71,13 @@ class TrainConfig:
     lr: float = 1e-3
     clip_norm: float = 10.0
     seed: int = 0
-    max_steps: int | None = 2000
+    max_steps: int | None = 1500
     epochs: float | None = None
     eval_every: int = 250
     eval_batches: int = 10  # validation batches (of eval_batch_size) per evaluation during training
     eval_batch_size: int = 512
     patience: int = 6  # evaluations without improvement before early stopping
+    bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
     keep_checkpoints: int = 3
 
     def model_overrides(self) -> dict:
@@ -168,6 +169,40 @@ def make_train_step(model, tx):
         return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state), metrics
 
     return jax.jit(train_step, donate_argnums=0)
+
+
+def make_bn_recompute(model):
+    """Population batch-norm statistics for the current parameters ("precise BN").
+
+    The running averages that training keeps lag behind parameters that move quickly, and
+    eval mode then normalises with stale statistics. Before every evaluation and checkpoint
+    the statistics are recomputed over fixed training batches with the parameters frozen:
+    the mean of the batch means and the total variance.
+    """
+
+    @jax.jit
+    def batch_moments(variables, batch):
+        zeros = jax.tree.map(jnp.zeros_like, variables["batch_stats"])
+        _, upd = model.apply({**variables, "batch_stats": zeros}, batch, train=True, mutable=["batch_stats"],
+                             rngs={"dropout": jax.random.PRNGKey(0)})
+        return upd["batch_stats"]
+
+    def recompute(variables, batches, momentum: float = 0.9):
+        if not batches or not jax.tree.leaves(variables.get("batch_stats", {})):
+            return variables.get("batch_stats", {})
+        # with zero running statistics, one train-mode pass leaves (1 - momentum) * batch moment
+        moments = [jax.tree.map(lambda x: x / (1.0 - momentum), batch_moments(variables, b)) for b in batches]
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *moments)
+
+        def population(node):
+            if set(node) == {"mean", "var"}:
+                m, v = node["mean"], node["var"]
+                return {"mean": m.mean(0), "var": (v + m ** 2).mean(0) - m.mean(0) ** 2}
+            return {k: population(x) for k, x in node.items()}
+
+        return population(stacked)
+
+    return recompute
 
 
 def make_optimizer(config: TrainConfig):
@@ -283,7 +318,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
         f"{len(test_idx):,} test samples; batch {spec.batch_size}, neighbour budget {spec.nbr_budget}")
     # The validation subset scored during training: a fixed, seeded sample of the split.
     val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.eval_batch_size])
-    best_step = None
+    best_step, trained_steps = None, 0
     if is_trainable(mcfg):
         meta = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False}
         if resuming:
@@ -294,6 +329,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
         state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec,
                                   eval_step, ckpt, metrics_path, log, progress, on_step)
         best_step = meta["best_step"]
+        trained_steps = int(state.step)
         if best_step is not None:
             state, _ = ckpt.restore(ckpt.best, jax.eval_shape(lambda: state))
     variables = {"params": state.params, "batch_stats": state.batch_stats}
@@ -307,7 +343,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
                "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
                "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
                "n_test": res["n"], "data": data_desc, "options": options, "variant": variant_name(config),
-               "train_steps": int(state.step) if is_trainable(mcfg) else 0, "best_step": best_step,
+               "train_steps": trained_steps, "best_step": best_step,
                "seconds": round(time.perf_counter() - t_start, 1)}
     write_json(workdir / "results.json", results)
     write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, options))
@@ -322,6 +358,9 @@ def variant_name(config: TrainConfig) -> str:
 def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec, eval_step, ckpt,
                 metrics_path, log, progress, on_step):
     train_step = make_train_step(model, tx)
+    recompute_bn = make_bn_recompute(model)
+    bn_idx = np.sort(epoch_order(train_idx, config.seed, 1_000_005, True)[: config.bn_batches * config.eval_batch_size])
+    bn_batches = list(iterate_batches(prep, bn_idx, eval_spec, shuffle=False)) if config.bn_batches else []
     counts = prep.nbr_counts()
     plans: dict[int, list] = {}
 
@@ -372,6 +411,8 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
                     bar.set_postfix(epoch=meta["epoch"], loss=f"{rec['loss_ft2']:.2f}", rmse_m=f"{rec['train_rmse_m']:.3f}",
                                     sps=f"{sps:.1f}")
                 if step % config.eval_every == 0 or step == total:
+                    state = state.replace(batch_stats=recompute_bn(
+                        {"params": state.params, "batch_stats": state.batch_stats}, bn_batches))
                     variables = {"params": state.params, "batch_stats": state.batch_stats}
                     val = evaluate_split(eval_step, variables, prep, val_sub, eval_spec)
                     v = float(np.mean(val["rmse_m"]))

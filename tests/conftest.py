@@ -34,10 +34,13 @@ def _cache_root(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("GISNET_CACHE", str(tmp_path_factory.getbasetemp() / "gisnet_cache"))
 
 
-def small_batch(prep, n=8, budget=None, split="train", offset=0):
+def small_batch(prep, n=8, budget=None, split="train", offset=0, moving=False):
     from gisnet_jax.data.batching import BatchSpec, make_batch
 
     idx = prep.split_indices(split)
+    if moving:  # scenes whose target covered at least 60 ft in its 3 s of history
+        rows = prep.s_row[idx].astype(np.int64)
+        idx = idx[prep.y[rows] - prep.y[rows - 30] > 60.0]
     counts = prep.nbr_counts()[idx]
     # scenes with neighbours first, so that the social and graph branches see data
     idx = np.concatenate([idx[counts > 0], idx[counts == 0]])[offset:offset + n]

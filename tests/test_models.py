@@ -170,8 +170,8 @@ def test_second_batch_of_same_shapes_does_not_retrace(prepared):
 
 
 # Exact parameter counts of every named model at the default sizes.
-PARAM_COUNTS = {"cv": 0, "v_lstm": 109_762, "s_lstm": 350_642, "cs_lstm": 190_898, "nls_lstm": 171_058,
-                "gisnet": 231_986}
+PARAM_COUNTS = {"cv": 0, "v_lstm": 163_330, "s_lstm": 373_330, "cs_lstm": 213_586, "nls_lstm": 193_746,
+                "gisnet": 229_970}
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
@@ -188,7 +188,7 @@ def test_ablation_switches_change_the_model(prepared):
     assert count(use_info=False) == PARAM_COUNTS["cs_lstm"]
     assert count(gcn_layers=3) == base + 64 * 64
     assert count(gcn_width=32) != base
-    assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 4 * 128 - 2 * 32  # x_traj, decoder input, BN
+    assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 128  # x_traj and its rows of the fuse layer
     assert count(graph="full") == base and count(decoder="autoregressive") == base + 2 * 4 * 128 - 0
     out = create_model(model_config("gisnet", graph="full")).apply(_vars(create_model(model_config(
         "gisnet", graph="full")), b), b)
@@ -214,7 +214,7 @@ def test_cv_is_exact_on_constant_velocity():
 
 @pytest.mark.parametrize("name", TRAINABLE)
 def test_overfits_eight_scenes(name, prepared):
-    b = small_batch(prepared[0], 8)
+    b = small_batch(prepared[0], 8, moving=True)
     model = create_model(model_config(name, dropout=0.0))
     tx = optax.adam(1e-3)
     state = init_state(model, tx, b, 0)

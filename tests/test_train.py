@@ -178,3 +178,35 @@ def test_help_documents_every_flag():
                  "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
                  "--decoder"):
         assert flag in r.stdout, flag
+
+
+def test_plots_of_a_run(run_a, monkeypatch):
+    from gisnet_jax.data.errors import GisnetError
+    from gisnet_jax.plots import plot_workdir
+
+    wd, _ = run_a
+    written = plot_workdir(wd, log=lambda *a: None)
+    names = sorted(p.name for p in written)
+    assert names == ["learning_curves.png", "rmse_vs_horizon.png", "trajectories.png"]
+    assert all(p.stat().st_size > 10_000 for p in written)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(GisnetError, match=r"pip install -e '\.\[plot\]'"):
+        plot_workdir(wd)
+
+
+def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
+    from gisnet_jax.ablation import run_ablation
+
+    base = tiny(synth_dir, max_steps=10, eval_every=10)
+    res = run_ablation(base, tmp_path, ["cv", "cs_lstm", "gisnet-no_info"], seeds=(0, 1), log=lambda *a: None,
+                       progress=False)
+    v = res["variants"]
+    assert set(v) == {"cv", "cs_lstm", "gisnet-no_info"}
+    for s in v.values():
+        assert len(s["rmse_m_per_seed"]) == 2 and len(s["mean_rmse_m"]) == 5
+    np.testing.assert_allclose(v["cv"]["std_rmse_m"], 0.0)  # no training: seeds agree
+    cs, cv = np.array(v["cs_lstm"]["mean_rmse_m"]), np.array(v["cv"]["mean_rmse_m"])
+    np.testing.assert_allclose(v["cs_lstm"]["improvement_vs_cv_pct"], (100 * (cv - cs) / cv).round(2), atol=0.02)
+    assert v["cs_lstm"]["improvement_vs_cs_lstm_pct"] == [0.0] * 5
+    md = (tmp_path / "ablation.md").read_text()
+    assert "| gisnet-no_info |" in md and "±" in md and json.loads((tmp_path / "ablation.json").read_text())

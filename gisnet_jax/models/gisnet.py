@@ -3,7 +3,7 @@
     encoder (shared LSTM) -> x_traj (target) + neighbour encodings
     neighbour encodings -> 13 x 3 grid -> social net -> x_social
     target + neighbours -> star-graph GCN -> x_info
-    [x_traj, x_social, x_info] -> batch norm, dropout -> LSTM decoder -> 25 x (x, y)
+    [x_traj, x_social, x_info] -> Dense, batch norm, LeakyReLU, dropout -> LSTM decoder -> 25 x (x, y)
 
 Every branch can be switched off for ablations; the baselines are configurations of the
 same module (see `gisnet_jax.models.factory`).
@@ -45,6 +45,7 @@ class ModelConfig:
     enc_dim: int = 64
     dyn_dim: int = 32
     dec_dim: int = 128
+    fuse_dim: int = 128  # Dense projection of [x_traj, x_social, x_info] before batch norm (0: none)
     batch_norm: bool = True
     dropout: float = 0.1
     # fixed rescaling of positions into and out of the network (lateral, longitudinal), ft;
@@ -102,9 +103,16 @@ class TrajectoryModel(nn.Module):
             feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, name="gcn")(
                 target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask))
         x = jnp.concatenate(feats, axis=-1)
+        if cfg.fuse_dim:
+            # a linear projection of the fused encoding, batch-normalised, then the activation:
+            # normalising raw branch outputs (many near-constant LeakyReLU units) made the
+            # running statistics of eval mode drift far from the batch statistics of training
+            x = nn.Dense(cfg.fuse_dim, name="fuse")(x)
         if cfg.batch_norm:
-            x = nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(
+            x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3, name="bn")(
                 x, mask=batch.sample_mask[:, None])
+        if cfg.fuse_dim:
+            x = leaky_relu(x)
         if cfg.dropout > 0:
             x = nn.Dropout(cfg.dropout, deterministic=not train)(x)
         out = Decoder(cfg.dec_dim, 25, cfg.decoder, name="decoder")(x)
