@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from gisnet_jax.data.errors import GisnetError, write_atomic_text
-from gisnet_jax.evaluate import DISPLAY, PUBLISHED, write_json
+from gisnet_jax.evaluate import PUBLISHED, write_json
 from gisnet_jax.train import TrainConfig, train_and_evaluate
 
 __all__ = ["VARIANTS", "run_ablation", "ablation_markdown"]
@@ -100,5 +100,3 @@ def ablation_markdown(res: dict) -> str:
     lines += [f"| {m} | " + " | ".join(f"{x:.2f}" for x in vals) + " |" for m, vals in PUBLISHED.items()]
     return "\n".join(lines) + "\n"
 
-
-_ = DISPLAY  # names shared with the results tables

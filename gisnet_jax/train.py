@@ -281,6 +281,13 @@ def _total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
     return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
 
 
+def _truncate_metrics(path: Path, step: int) -> None:
+    """Drops curve records past `step` (written before an interruption; they are redone)."""
+    if path.exists():
+        keep = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
+        write_atomic_text(path, "".join(line + "\n" for line in keep))
+
+
 def _log_jsonl(path: Path, rec: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(rec) + "\n")
@@ -326,6 +333,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
             if restored is not None:
                 state, meta = restored, m
                 log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
+                _truncate_metrics(metrics_path, int(state.step))
         state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec,
                                   eval_step, ckpt, metrics_path, log, progress, on_step)
         best_step = meta["best_step"]

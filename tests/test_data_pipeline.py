@@ -11,7 +11,6 @@ from gisnet_jax.data import cache as cache_mod
 from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, nbr_budget, plan_batches
 from gisnet_jax.data.cache import prepare
 from gisnet_jax.data.protocol import ProtocolOptions
-from gisnet_jax.data.reader import read_ngsim
 from gisnet_jax.data.synthetic import SimConfig, simulate
 
 

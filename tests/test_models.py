@@ -1,7 +1,5 @@
 """The model blocks against the paper's equations, and the invariances batching must keep."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np

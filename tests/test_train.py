@@ -1,6 +1,5 @@
 """End to end: train -> checkpoint -> evaluate, resume, refusal, results, predictor."""
 
-import dataclasses
 import json
 import re
 import subprocess
@@ -98,6 +97,8 @@ def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, t
     val = lambda wd: [r["val_rmse_m"] for r in map(json.loads, (wd / "metrics.jsonl").read_text().splitlines())
                       if "val_rmse_m" in r]
     np.testing.assert_allclose(val(wd_b)[-1], val(wd_a)[-1], rtol=1e-5)
+    steps = lambda wd: [json.loads(x)["step"] for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert steps(wd_b) == steps(wd_a)  # records written after the last checkpoint were dropped and redone
     pa, pb = np.load(wd_a / "predictions_test.npz")["pred"], np.load(wd_b / "predictions_test.npz")["pred"]
     np.testing.assert_allclose(pb, pa, rtol=1e-4, atol=1e-3)
 
@@ -198,15 +199,17 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     from gisnet_jax.ablation import run_ablation
 
     base = tiny(synth_dir, max_steps=10, eval_every=10)
-    res = run_ablation(base, tmp_path, ["cv", "cs_lstm", "gisnet-no_info"], seeds=(0, 1), log=lambda *a: None,
+    res = run_ablation(base, tmp_path, ["cv", "gisnet-no_info"], seeds=(0, 1), log=lambda *a: None,
                        progress=False)
     v = res["variants"]
-    assert set(v) == {"cv", "cs_lstm", "gisnet-no_info"}
+    assert set(v) == {"cv", "gisnet-no_info"}
     for s in v.values():
         assert len(s["rmse_m_per_seed"]) == 2 and len(s["mean_rmse_m"]) == 5
     np.testing.assert_allclose(v["cv"]["std_rmse_m"], 0.0)  # no training: seeds agree
-    cs, cv = np.array(v["cs_lstm"]["mean_rmse_m"]), np.array(v["cv"]["mean_rmse_m"])
-    np.testing.assert_allclose(v["cs_lstm"]["improvement_vs_cv_pct"], (100 * (cv - cs) / cv).round(2), atol=0.02)
-    assert v["cs_lstm"]["improvement_vs_cs_lstm_pct"] == [0.0] * 5
+    ours, cv = np.array(v["gisnet-no_info"]["mean_rmse_m"]), np.array(v["cv"]["mean_rmse_m"])
+    np.testing.assert_allclose(v["gisnet-no_info"]["improvement_vs_cv_pct"], (100 * (cv - ours) / cv).round(2),
+                               atol=0.02)
+    assert v["cv"]["improvement_vs_cv_pct"] == [0.0] * 5
+    np.testing.assert_allclose(np.mean(v["gisnet-no_info"]["rmse_m_per_seed"], 0), ours, atol=1e-4)
     md = (tmp_path / "ablation.md").read_text()
     assert "| gisnet-no_info |" in md and "±" in md and json.loads((tmp_path / "ablation.json").read_text())

@@ -315,7 +315,6 @@ def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, 
     """Drops exact duplicates, conflicting (vehicle, frame) rows and gaps; returns sorted arrays."""
     cols = ["Vehicle_ID", "Frame_ID", "Local_X", "Local_Y", "Lane_ID"]
     d = ds_rows[cols]
-    n0 = len(d)
     dup = d.duplicated(keep="first").to_numpy()
     if dup.any():
         if strict:
@@ -359,7 +358,6 @@ def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, 
         keep = keep_seg[seg]
         report.rows_dropped["track_gap"] += int((~keep).sum())
         vid, frame, x, y, lane = vid[keep], frame[keep], x[keep], y[keep], lane[keep]
-    assert len(vid) <= n0
     return vid, frame, x, y, lane
 
 

@@ -175,7 +175,6 @@ class _Road:
             return
         best_gain = np.full(len(cand), 0.2)  # threshold (ft/s^2)
         best_lane = s["lane"][cand].copy()
-        lead = self._leaders(key_sorted, order)
         for d in (-1, 1):
             tl = s["lane"][cand] + d
             y = s["y"][cand]

@@ -88,7 +88,7 @@ class GCN(nn.Module):
     @nn.compact
     def __call__(self, target_enc: Array, nbr_enc: Array, sample_mask: Array, nbr_scene: Array,
                  nbr_mask: Array) -> Array:
-        b, n = target_enc.shape[0], nbr_enc.shape[0]
+        b = target_enc.shape[0]
         h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
         if self.graph == "star":
             g = star_graph(sample_mask, nbr_scene, nbr_mask)
