@@ -9,6 +9,7 @@ split and write ``results.json``, ``rmse_table.md`` and the test predictions.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -110,7 +111,8 @@ def load_data(config: TrainConfig, log=print):
     """Prepared data of the run: `config.data_dir`, or the synthetic default (generated once)."""
     if config.data_dir:
         src = Path(config.data_dir).expanduser()
-        cache = default_cache_root() / "prepared" / (src.resolve().name or "data")
+        tag = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:8]  # same-named folders stay apart
+        cache = default_cache_root() / "prepared" / f"{src.resolve().name or 'data'}-{tag}"
         data_desc = str(src)
     else:
         tag = f"synthetic-us101-{config.synthetic_minutes:g}min-seed{config.synthetic_seed}"
