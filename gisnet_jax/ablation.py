@@ -99,4 +99,3 @@ def ablation_markdown(res: dict) -> str:
               "| model | 1 s | 2 s | 3 s | 4 s | 5 s |", "| --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {m} | " + " | ".join(f"{x:.2f}" for x in vals) + " |" for m, vals in PUBLISHED.items()]
     return "\n".join(lines) + "\n"
-

@@ -348,16 +348,22 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
                          desc="test")
     np.savez(workdir / "predictions_test.npz", pred=res["pred"], fut=res["fut"], mask=res["mask"],
              sample_index=res["sample_index"])
-    options = {**config.protocol().to_dict(), **config.model_overrides()}
-    results = {"model": config.model, "split": "test", "horizons_s": list(HORIZONS_S),
-               "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
-               "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
-               "n_test": res["n"], "data": data_desc, "options": options, "variant": variant_name(config),
-               "train_steps": trained_steps, "best_step": best_step,
-               "seconds": round(time.perf_counter() - t_start, 1)}
+    results = result_record(config, config, "test", res, data_desc)
+    options = results["options"]
+    results.update(train_steps=trained_steps, best_step=best_step, seconds=round(time.perf_counter() - t_start, 1))
     write_json(workdir / "results.json", results)
     write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, options))
     return results
+
+
+def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res: dict, data_desc: str) -> dict:
+    """The results.json form of an evaluation: model, split, horizons, RMSE, data, options."""
+    return {"model": config.model, "split": split, "horizons_s": list(HORIZONS_S),
+            "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
+            "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
+            "n_test": res["n"], "data": data_desc,
+            "options": {**data_config.protocol().to_dict(), **config.model_overrides()},
+            "variant": variant_name(config)}
 
 
 def variant_name(config: TrainConfig) -> str:
@@ -508,12 +514,8 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     else:
         variables = {}
     res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
-    options = {**data_config.protocol().to_dict(), **config.model_overrides()}
-    result = {"model": config.model, "split": split, "horizons_s": list(HORIZONS_S),
-              "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
-              "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
-              "n_test": res["n"], "data": data_desc, "options": options, "variant": variant_name(config),
-              "workdir": str(workdir)}
+    result = result_record(config, data_config, split, res, data_desc)
+    result["workdir"] = str(workdir)
     if out is None:
         tag = Path(data_dir).expanduser().name if data_dir else "own"
         out = workdir / f"eval-{tag}-{split}.json"
