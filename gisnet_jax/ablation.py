@@ -14,7 +14,11 @@ from gisnet_jax.train import TrainConfig, train_and_evaluate
 
 __all__ = ["VARIANTS", "run_ablation", "ablation_markdown"]
 
-# name -> (model, ablation switches)
+# The paper's training as first implemented: plain Adam at a constant rate, the raw
+# parameters evaluated, positions as summed displacements (no constant-velocity residual).
+PAPER_RECIPE = {"schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement"}
+
+# name -> (model, switches: ablation switches and training options)
 VARIANTS = {
     "cv": ("cv", {}),
     "v_lstm": ("v_lstm", {}),
@@ -29,6 +33,11 @@ VARIANTS = {
     "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
+    "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
+    # the recipe before the schedule, the parameter average and the CV residual
+    "gisnet-paper_recipe": ("gisnet", PAPER_RECIPE),
+    "cs_lstm-paper_recipe": ("cs_lstm", PAPER_RECIPE),
+    "v_lstm-paper_recipe": ("v_lstm", PAPER_RECIPE),
 }
 DEFAULT_VARIANTS = ("cv", "v_lstm", "s_lstm", "cs_lstm", "nls_lstm", "gisnet", "gisnet-no_social", "gisnet-no_info",
                     "gisnet-full_graph")

@@ -149,7 +149,7 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     import orbax.checkpoint as ocp
 
     from gisnet_jax.models.factory import config_from_dict, create_model, is_trainable
-    from gisnet_jax.train import TrainConfig, init_state, make_optimizer
+    from gisnet_jax.train import eval_variables, init_state, make_optimizer, train_config_from_dict
 
     path = Path(workdir_or_checkpoint).expanduser().absolute()
     if not path.exists():
@@ -162,8 +162,8 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
                   np.zeros((1, T_FUT), bool), np.ones(1, bool), np.zeros((N_CELLS + 1, T_HIST, 2), np.float32),
                   np.zeros(N_CELLS + 1, np.int32), np.ones(N_CELLS + 1, np.int32), np.zeros(N_CELLS + 1, bool),
                   np.zeros(1, np.int32))
-    tconf = TrainConfig(**{k: v for k, v in saved["config"].items() if k in TrainConfig.__dataclass_fields__})
-    state = init_state(model, make_optimizer(tconf), dummy, tconf.seed)
+    tconf = train_config_from_dict(saved["config"])
+    state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
     if is_trainable(mcfg):
         if path == workdir:
             ckdir = workdir / "checkpoints" / "best"
@@ -181,4 +181,4 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
             state=ocp.args.StandardRestore(jax.eval_shape(lambda: state))))
         state = restored["state"]
         mgr.close()
-    return Predictor(model, {"params": state.params, "batch_stats": state.batch_stats}, mcfg)
+    return Predictor(model, eval_variables(state), mcfg)

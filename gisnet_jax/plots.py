@@ -137,7 +137,7 @@ def plot_workdir(workdir: str | Path, log=print) -> list[Path]:
         if ppath.exists():
             from gisnet_jax.train import load_data, load_run_config
 
-            prep, _, _ = load_data(load_run_config(run), log=lambda *a: None)
+            prep, _, _ = load_data(load_run_config(run)[0], log=lambda *a: None)
             d = np.load(ppath)
             chosen = choose_scenes(prep, d["sample_index"], d["pred"], d["fut"])
             if chosen:

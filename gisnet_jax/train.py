@@ -32,7 +32,8 @@ from gisnet_jax.data.errors import GisnetError, write_atomic_text
 from gisnet_jax.data.protocol import ProtocolOptions
 from gisnet_jax.data.synthetic import make_synthetic
 from gisnet_jax.evaluate import (FT_TO_M, HORIZONS_S, evaluate_split, make_eval_step, rmse_table_md, write_json)
-from gisnet_jax.models.factory import create_model, is_trainable, model_config
+from gisnet_jax.models.factory import (ABLATION_FIELDS, config_from_dict, create_model, is_trainable, legacy_fuse_norm,
+                                      model_config)
 
 __all__ = ["TrainConfig", "TrainState", "ConfigMismatchError", "TrainingDivergedError", "train_and_evaluate",
            "make_train_step", "load_data", "build_model", "init_state", "default_cache_root"]
@@ -60,7 +61,10 @@ class TrainConfig:
     graph: str | None = None
     decoder: str | None = None
     dropout: float | None = None
-    batch_norm: bool | None = None
+    fuse_norm: str | None = None
+    branch_norm: bool | None = None
+    output: str | None = None
+    enc_input: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -70,21 +74,26 @@ class TrainConfig:
     # optimisation
     batch_size: int = 128
     lr: float = 1e-3
+    # learning-rate schedule: "constant" (the paper's Adam at lr) or "cosine" (linear warm-up
+    # over warmup_steps, then cosine decay to lr * lr_end_frac at the last step)
+    schedule: str = "cosine"
+    warmup_steps: int = 100
+    lr_end_frac: float = 0.01
+    weight_decay: float = 0.0  # > 0: AdamW's decoupled weight decay
+    ema: float = 0.995  # decay of the parameter average that is evaluated and saved (0: the raw parameters)
     clip_norm: float = 10.0
     seed: int = 0
     max_steps: int | None = 1500
     epochs: float | None = None
-    eval_every: int = 250
-    eval_batches: int = 10  # validation batches (of eval_batch_size) per evaluation during training
+    eval_every: int = 150
+    eval_batches: int = 20  # validation batches (of eval_batch_size) per evaluation during training
     eval_batch_size: int = 512
     patience: int = 6  # evaluations without improvement before early stopping
     bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
     keep_checkpoints: int = 3
 
     def model_overrides(self) -> dict:
-        keys = ("use_traj", "social", "use_info", "gcn_layers", "gcn_width", "graph", "decoder", "dropout",
-                "batch_norm")
-        return {k: getattr(self, k) for k in keys if getattr(self, k) is not None}
+        return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
 
     def protocol(self) -> ProtocolOptions:
         return ProtocolOptions(neighbours_all_splits=self.neighbours_all_splits,
@@ -93,11 +102,17 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def run_name(self) -> str:
+        """<model>-<8 hex digits of the options>: the default workdir name, the same for the
+        same options, so that running the same command again resumes or reuses the run."""
+        return f"{self.model}-{hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:8]}"
+
 
 @flax.struct.dataclass
 class TrainState:
     step: jax.Array
     params: Any
+    ema_params: Any  # average of `params` that is evaluated and saved; {} when the average is off
     batch_stats: Any
     opt_state: Any
     rng: jax.Array  # raw uint32[2] key; per-step keys are fold_in(rng, step)
@@ -135,14 +150,22 @@ def batch_spec(prep, batch_size: int) -> BatchSpec:
     return BatchSpec(batch_size, nbr_budget(prep.nbr_counts(), batch_size))
 
 
-def init_state(model, tx, example_batch, seed: int) -> TrainState:
+def init_state(model, tx, example_batch, seed: int, ema: float = 0.0) -> TrainState:
     rng = jax.random.PRNGKey(seed)
     p_rng, d_rng = jax.random.split(rng)
     variables = jax.jit(lambda r, b: model.init(r, b, train=False))({"params": p_rng, "dropout": d_rng},
                                                                      example_batch)
     params = variables.get("params", {})
-    return TrainState(step=jnp.array(0, jnp.int32), params=params, batch_stats=variables.get("batch_stats", {}),
-                      opt_state=tx.init(params), rng=jax.random.fold_in(rng, 1))
+    ema_params = jax.tree.map(jnp.copy, params) if ema > 0 else {}
+    return TrainState(step=jnp.array(0, jnp.int32), params=params, ema_params=ema_params,
+                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
+                      rng=jax.random.fold_in(rng, 1))
+
+
+def eval_variables(state: TrainState) -> dict:
+    """The variables that are evaluated, saved as best and used for inference."""
+    return {"params": state.ema_params if jax.tree.leaves(state.ema_params) else state.params,
+            "batch_stats": state.batch_stats}
 
 
 def masked_mse(pred, batch):
@@ -152,8 +175,13 @@ def masked_mse(pred, batch):
     return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
-def make_train_step(model, tx):
-    """train_step(state, batch) -> (state, metrics); jitted, donating the state."""
+def make_train_step(model, tx, ema: float = 0.0):
+    """train_step(state, batch) -> (state, metrics); jitted, donating the state.
+
+    With ema > 0 the state also keeps an exponential moving average of the parameters,
+    with decay min(ema, (1 + step) / (10 + step)) so that early steps are not averaged in
+    for long.
+    """
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
@@ -167,8 +195,15 @@ def make_train_step(model, tx):
         (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
+        if ema > 0:
+            t = state.step.astype(jnp.float32)
+            d = jnp.minimum(ema, (1.0 + t) / (10.0 + t))
+            ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
+        else:
+            ema_params = state.ema_params
         metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, params=params, batch_stats=batch_stats, opt_state=opt_state), metrics
+        return state.replace(step=state.step + 1, params=params, ema_params=ema_params, batch_stats=batch_stats,
+                             opt_state=opt_state), metrics
 
     return jax.jit(train_step, donate_argnums=0)
 
@@ -207,8 +242,24 @@ def make_bn_recompute(model):
     return recompute
 
 
-def make_optimizer(config: TrainConfig):
-    return optax.chain(optax.clip_by_global_norm(config.clip_norm), optax.adam(config.lr))
+def learning_rate(config: TrainConfig, total_steps: int):
+    """The learning rate as a function of the step (an optax schedule) or a constant."""
+    if config.schedule == "constant":
+        return config.lr
+    if config.schedule == "cosine":
+        warm = min(config.warmup_steps, max(total_steps - 1, 0))
+        return optax.warmup_cosine_decay_schedule(0.0 if warm else config.lr, config.lr, warm,
+                                                  max(total_steps, warm + 1), config.lr * config.lr_end_frac)
+    raise GisnetError(f"unknown schedule {config.schedule!r}; valid: constant, cosine")
+
+
+def make_optimizer(config: TrainConfig, total_steps: int | None = None):
+    """Global-norm clipping, then Adam (AdamW with weight_decay > 0) at the schedule's rate.
+
+    `total_steps` is where the schedule ends (default: `config.max_steps`)."""
+    lr = learning_rate(config, total_steps or config.max_steps or 1)
+    opt = optax.adamw(lr, weight_decay=config.weight_decay) if config.weight_decay > 0 else optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), opt)
 
 
 def _versions() -> dict:
@@ -237,9 +288,17 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> bool:
     path = workdir / "config.json"
     if not path.exists():
         return False
-    old = json.loads(path.read_text()).get("config", {})
-    new = config.to_dict()
+    saved = json.loads(path.read_text())
+    old, new = train_config_from_dict(saved.get("config", {})).to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    if not diff and "model_config" in saved:  # the same switches may resolve to other model defaults
+        as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
+        old_m, new_m = as_json(config_from_dict(saved["model_config"])), as_json(build_model(config)[0])
+        changed = [k for k in sorted(old_m) if old_m[k] != new_m.get(k)]
+        if changed:
+            desc = "; ".join(f"{k}: {old_m[k]!r} there, {new_m.get(k)!r} now" for k in changed)
+            raise ConfigMismatchError(f"{workdir} holds a run of another model definition ({desc}); use another "
+                                      "--workdir, or pass those options explicitly to resume")
     if diff:
         desc = "; ".join(f"--{k.replace('_', '-')}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff)
         raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
@@ -264,8 +323,18 @@ class _Checkpoints:
         step = mgr.latest_step() if step is None else step
         if step is None:
             return None, None
-        r = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
-                                                      meta=ocp.args.JsonRestore()))
+        restore = lambda target: mgr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+        try:
+            r = restore(abstract_state)
+        except ValueError as e:
+            # checkpoints written before the parameter average existed hold no ema_params
+            if "ema_params" not in str(e) or jax.tree.leaves(abstract_state.ema_params):
+                raise
+            target = {f.name: getattr(abstract_state, f.name) for f in dataclasses.fields(TrainState)
+                      if f.name != "ema_params"}
+            r = restore(target)
+            r = {"state": TrainState(ema_params={}, **r["state"]), "meta": r["meta"]}
         return r["state"], r["meta"]
 
     def wait(self):
@@ -303,8 +372,11 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     """
     t_start = time.perf_counter()
     workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     resuming = check_workdir_config(workdir, config)
+    if resuming and (workdir / "results.json").exists():
+        log(f"{workdir} holds this run, finished: reusing its results.json (a new --workdir trains anew)")
+        return json.loads((workdir / "results.json").read_text())
+    log(f"{'resuming the run in' if resuming else 'workdir:'} {workdir}")
     mcfg, model = build_model(config)
     prep, manifest, data_desc = load_data(config, log=log)
     spec = batch_spec(prep, config.batch_size)
@@ -312,13 +384,16 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     if len(train_idx) == 0 or len(test_idx) == 0:
         raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
-    if not resuming:
+    if not resuming:  # the workdir is made only once the data are known to be usable
+        workdir.mkdir(parents=True, exist_ok=True)
         write_atomic_text(workdir / "config.json", json.dumps(
             {"config": config.to_dict(), "model_config": dataclasses.asdict(mcfg), "versions": _versions(),
              "git_commit": _git_commit(), "data": data_desc, "batch_spec": dataclasses.asdict(spec)}, indent=2))
-    tx = make_optimizer(config)
+    total = _total_steps(config, len(plan_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
+                                                  spec)))
+    tx = make_optimizer(config, total)
     example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
-    state = init_state(model, tx, example, config.seed)
+    state = init_state(model, tx, example, config.seed, config.ema)
     eval_step = make_eval_step(model)
     ckpt = _Checkpoints(workdir, config.keep_checkpoints)
     metrics_path = workdir / "metrics.jsonl"
@@ -336,13 +411,13 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
                 state, meta = restored, m
                 log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
                 _truncate_metrics(metrics_path, int(state.step))
-        state, meta = _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec,
+        state, meta = _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub, spec, eval_spec,
                                   eval_step, ckpt, metrics_path, log, progress, on_step)
         best_step = meta["best_step"]
         trained_steps = int(state.step)
         if best_step is not None:
             state, _ = ckpt.restore(ckpt.best, jax.eval_shape(lambda: state))
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    variables = eval_variables(state)
     ckpt.close()
     res = evaluate_split(eval_step, variables, prep, test_idx, eval_spec, collect=True, progress=progress,
                          desc="test")
@@ -371,9 +446,9 @@ def variant_name(config: TrainConfig) -> str:
     return config.model + "".join(f"+{k}={v}" for k, v in sorted(o.items()))
 
 
-def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, eval_spec, eval_step, ckpt,
+def _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub, spec, eval_spec, eval_step, ckpt,
                 metrics_path, log, progress, on_step):
-    train_step = make_train_step(model, tx)
+    train_step = make_train_step(model, tx, config.ema)
     recompute_bn = make_bn_recompute(model)
     bn_idx = np.sort(epoch_order(train_idx, config.seed, 1_000_005, True)[: config.bn_batches * config.eval_batch_size])
     bn_batches = list(iterate_batches(prep, bn_idx, eval_spec, shuffle=False)) if config.bn_batches else []
@@ -386,7 +461,6 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
             plans[epoch] = plan_batches(counts, epoch_order(train_idx, config.seed, epoch, True), spec)
         return plans[epoch]
 
-    total = _total_steps(config, len(plan(0)))
     step = int(state.step)
     if meta.get("stopped") or step >= total:
         return state, meta
@@ -427,9 +501,8 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
                     bar.set_postfix(epoch=meta["epoch"], loss=f"{rec['loss_ft2']:.2f}", rmse_m=f"{rec['train_rmse_m']:.3f}",
                                     sps=f"{sps:.1f}")
                 if step % config.eval_every == 0 or step == total:
-                    state = state.replace(batch_stats=recompute_bn(
-                        {"params": state.params, "batch_stats": state.batch_stats}, bn_batches))
-                    variables = {"params": state.params, "batch_stats": state.batch_stats}
+                    state = state.replace(batch_stats=recompute_bn(eval_variables(state), bn_batches))
+                    variables = eval_variables(state)
                     val = evaluate_split(eval_step, variables, prep, val_sub, eval_spec)
                     v = float(np.mean(val["rmse_m"]))
                     rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]], val_mean_rmse_m=round(v, 4))
@@ -438,7 +511,7 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
                         meta.update(best_val=v, best_step=step, bad_evals=0)
                     else:
                         meta["bad_evals"] += 1
-                    finite = all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(state.params))
+                    finite = all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(variables["params"]))
                     if not finite:
                         raise TrainingDivergedError(
                             f"the parameters became NaN or Inf at step {step}; the last good checkpoint in "
@@ -470,7 +543,7 @@ def _train_loop(config, model, tx, state, meta, prep, train_idx, val_sub, spec, 
 def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, which: str = "best"):
     """Model variables from the workdir's best (or latest) checkpoint."""
     tx = make_optimizer(config)
-    state = init_state(model, tx, example_batch, config.seed)
+    state = init_state(model, tx, example_batch, config.seed, config.ema)
     ckpt = _Checkpoints(workdir, config.keep_checkpoints)
     try:
         mgr = ckpt.best if which == "best" and ckpt.best.latest_step() is not None else ckpt.latest
@@ -479,15 +552,32 @@ def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, 
         ckpt.close()
     if restored is None:
         raise GisnetError(f"{workdir}: no checkpoint saved yet")
-    return {"params": restored.params, "batch_stats": restored.batch_stats}, meta
+    return eval_variables(restored), meta
 
 
-def load_run_config(workdir: Path) -> TrainConfig:
+# Options added after the first workdirs were written, with the value that a run without
+# them had (so that an old workdir still resumes and rescores as it was trained).
+LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
+                       "ema": 0.0}
+
+
+def train_config_from_dict(d: dict) -> TrainConfig:
+    """The TrainConfig of a saved dict (config.json's config), old workdirs included."""
+    d = {**LEGACY_TRAIN_FIELDS, **d}
+    if "batch_norm" in d and "fuse_norm" not in d:
+        d["fuse_norm"] = legacy_fuse_norm(d["batch_norm"])
+    return TrainConfig(**{k: v for k, v in d.items() if k in TrainConfig.__dataclass_fields__})
+
+
+def load_run_config(workdir: Path) -> tuple[TrainConfig, Any]:
+    """The training and model configs that a workdir's run was made with."""
     path = Path(workdir) / "config.json"
     if not path.exists():
         raise GisnetError(f"{workdir}: no config.json; expected the workdir of a training run")
-    saved = json.loads(path.read_text())["config"]
-    return TrainConfig(**{k: v for k, v in saved.items() if k in TrainConfig.__dataclass_fields__})
+    saved = json.loads(path.read_text())
+    config = train_config_from_dict(saved["config"])
+    mcfg = config_from_dict(saved["model_config"]) if "model_config" in saved else build_model(config)[0]
+    return config, mcfg
 
 
 def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: str = "test",
@@ -498,11 +588,11 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     workdir); never touches the training run's results.json.
     """
     workdir = Path(workdir)
-    config = load_run_config(workdir)
+    config, mcfg = load_run_config(workdir)
     if split not in ("train", "val", "test", "all"):
         raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
     data_config = dataclasses.replace(config, data_dir=data_dir) if data_dir else config
-    mcfg, model = build_model(config)
+    model = create_model(mcfg)
     prep, _, data_desc = load_data(data_config, log=log)
     spec = batch_spec(prep, config.eval_batch_size)
     idx = prep.split_indices(split)

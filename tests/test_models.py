@@ -213,7 +213,9 @@ def test_cv_is_exact_on_constant_velocity():
 @pytest.mark.parametrize("name", TRAINABLE)
 def test_overfits_eight_scenes(name, prepared):
     b = small_batch(prepared[0], 8, moving=True)
-    model = create_model(model_config(name, dropout=0.0))
+    # the paper's output form: with the default CV residual these near-constant-velocity
+    # scenes start close to the truth, and the test is of the networks' capacity
+    model = create_model(model_config(name, dropout=0.0, output="displacement"))
     tx = optax.adam(1e-3)
     state = init_state(model, tx, b, 0)
     step = make_train_step(model, tx)

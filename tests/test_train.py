@@ -79,6 +79,29 @@ def test_evaluate_recomputes_from_the_best_checkpoint(run_a, synth_dir, tmp_path
     assert (wd / "results.json").read_text() == before
 
 
+def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
+    """The default output corrects the CV extrapolation, so even 30 steps of training keep the
+    first predicted steps close to CV's on the same test samples. (The paper's summed
+    displacements, trained the same way, measured 2.2 m at 0.2 s against CV's 0.28 m here,
+    and after 1,500 steps on the synthetic default 0.50 m against 0.24 m.)"""
+    wd, res = run_a
+    from gisnet_jax.data.batching import iterate_batches
+    from gisnet_jax.evaluate import rmse_from_predictions
+    from gisnet_jax.models import create_model
+    from gisnet_jax.train import batch_spec, load_data
+
+    d = np.load(wd / "predictions_test.npz")
+    prep, _, _ = load_data(tiny(synth_dir), log=lambda *a: None)
+    cv = create_model("cv")
+    preds = [np.asarray(cv.apply({}, b))[: int(b.sample_mask.sum())]
+             for b in iterate_batches(prep, d["sample_index"], batch_spec(prep, 256), shuffle=False)]
+    cv_rmse = rmse_from_predictions(np.concatenate(preds), d["fut"], d["mask"])
+    ours = np.asarray(res["rmse_m_per_step"])
+    np.testing.assert_allclose(ours, rmse_from_predictions(d["pred"], d["fut"], d["mask"]), atol=1e-4)
+    assert ours[0] <= 1.15 * cv_rmse[0] and np.all(ours[:5] <= 2.0 * cv_rmse[:5]), (ours[:5], cv_rmse[:5])
+    assert np.all(np.diff(ours[:5]) > 0), ours[:5]  # the error rises with the horizon
+
+
 def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, tmp_path):
     wd_a, res_a = run_a
     wd_b = tmp_path / "b"
@@ -107,6 +130,40 @@ def test_changed_config_is_refused(run_a, synth_dir):
     wd, _ = run_a
     with pytest.raises(ConfigMismatchError, match=r"--lr: 0.001 there, 0.01 now.*--seed: 0 there, 1 now"):
         train_and_evaluate(tiny(synth_dir, lr=1e-2, seed=1), wd, log=lambda *a: None, progress=False)
+
+
+def test_a_finished_run_is_reused_not_rescored(run_a, synth_dir):
+    wd, res = run_a
+    before = {f: (wd / f).stat().st_mtime_ns for f in ("results.json", "metrics.jsonl", "predictions_test.npz")}
+    logs = []
+    again = train_and_evaluate(tiny(synth_dir), wd, log=logs.append, progress=False)
+    assert again == json.loads((wd / "results.json").read_text()) and again["rmse_m"] == res["rmse_m"]
+    assert any("finished: reusing its results.json" in str(m) for m in logs), logs
+    assert {f: (wd / f).stat().st_mtime_ns for f in before} == before
+
+
+def test_a_run_that_fails_before_training_leaves_no_workdir(tmp_path):
+    from gisnet_jax.data.errors import NGSIMFormatError
+
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 2 3\n")
+    wd = tmp_path / "run"
+    with pytest.raises(NGSIMFormatError):
+        train_and_evaluate(TrainConfig(data_dir=str(bad)), wd, log=lambda *a: None, progress=False)
+    assert not wd.exists()
+    r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", "--data-dir", str(bad), "--no-progress"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "bad.txt" in r.stderr, r.stderr
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_default_workdir_follows_the_options():
+    from experiments.train_ngsim import build_parser, config_from_args
+
+    name = lambda *argv: config_from_args(build_parser().parse_args(list(argv))).run_name()
+    assert name() == name() and name().startswith("gisnet-")
+    assert name("--seed", "1") != name() and name("--model", "cs_lstm").startswith("cs_lstm-")
+    assert name("--ema", "0") != name()
 
 
 def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
@@ -177,7 +234,8 @@ def test_help_documents_every_flag():
     assert r.returncode == 0
     for flag in ("--data-dir", "--workdir", "--model", "--max-steps", "--epochs", "--batch-size", "--lr", "--seed",
                  "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
-                 "--decoder"):
+                 "--decoder", "--schedule", "--warmup-steps", "--weight-decay", "--ema", "--output", "--fuse-norm",
+                 "--branch-norm", "--enc-input", "--eval-batches"):
         assert flag in r.stdout, flag
 
 
@@ -213,3 +271,42 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     np.testing.assert_allclose(np.mean(v["gisnet-no_info"]["rmse_m_per_seed"], 0), ours, atol=1e-4)
     md = (tmp_path / "ablation.md").read_text()
     assert "| gisnet-no_info |" in md and "±" in md and json.loads((tmp_path / "ablation.json").read_text())
+
+
+def _start_cli(args, cwd=None):
+    return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+
+
+def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
+    import signal
+    import time
+
+    wd = tmp_path / "run"
+    args = ["--data-dir", str(synth_dir), "--workdir", str(wd), "--batch-size", "16", "--max-steps", "400",
+            "--eval-every", "20", "--eval-batches", "1", "--no-progress"]
+    # 1. during the first compile: the model line is printed right before the train step compiles
+    p = _start_cli(args)
+    line = ""
+    while not line.startswith("model "):
+        line = p.stdout.readline()
+        assert line or p.poll() is None, p.stderr.read()
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, err)
+    assert "run the same command to resume" in err and f"--workdir {wd}" in err, err
+    # 2. after the first checkpoint
+    p = _start_cli(args)
+    deadline = time.time() + 300
+    while not any(d.name.isdigit() for d in (wd / "checkpoints" / "latest").glob("*")):
+        assert time.time() < deadline and p.poll() is None, p.communicate()
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "interrupted" in err, (p.returncode, err)
+    assert not (wd / "results.json").exists()
+    # the same command resumes from that checkpoint and finishes
+    r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", *args], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "resuming from step" in r.stdout and (wd / "results.json").exists()

@@ -20,7 +20,7 @@ _BASE = {
 }
 MODEL_NAMES = tuple(_BASE)
 ABLATION_FIELDS = ("use_traj", "social", "use_info", "gcn_layers", "gcn_width", "graph", "decoder", "dropout",
-                   "batch_norm")
+                   "fuse_norm", "branch_norm", "output", "enc_input")
 
 
 def model_config(name: str, **overrides) -> ModelConfig:
@@ -49,6 +49,19 @@ def create_model(config: ModelConfig | str):
     return TrajectoryModel(config)
 
 
+# Fields added after the first workdirs were written, with the value that a run without
+# them had; `batch_norm` (on/off) became `fuse_norm`.
+LEGACY_MODEL_FIELDS = {"enc_input": "position", "branch_norm": False}
+
+
+def legacy_fuse_norm(batch_norm):
+    return None if batch_norm is None else ("batch" if batch_norm else "none")
+
+
 def config_from_dict(d: dict) -> ModelConfig:
+    """The ModelConfig of a saved dict (config.json's model_config), old workdirs included."""
+    d = {**LEGACY_MODEL_FIELDS, **d}
+    if "fuse_norm" not in d:
+        d["fuse_norm"] = legacy_fuse_norm(d.get("batch_norm", True))
     names = {f.name for f in dataclasses.fields(ModelConfig)}
     return ModelConfig(**{k: v for k, v in d.items() if k in names})

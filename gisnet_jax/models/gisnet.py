@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
 from gisnet_jax.models.graph import GCN
@@ -27,6 +28,9 @@ Array = jax.Array
 __all__ = ["ModelConfig", "TrajectoryModel"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
+OUTPUT_KINDS = ("displacement", "position", "cv_residual")
+ENC_INPUTS = ("position", "position_velocity")
+FUSE_NORMS = ("batch", "layer", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,14 +50,22 @@ class ModelConfig:
     dyn_dim: int = 32
     dec_dim: int = 128
     fuse_dim: int = 128  # Dense projection of [x_traj, x_social, x_info] before batch norm (0: none)
-    batch_norm: bool = True
     dropout: float = 0.1
     # fixed rescaling of positions into and out of the network (lateral, longitudinal), ft;
     # keeps activations and outputs of order one, no learned parameters
     pos_scale_ft: tuple = (10.0, 100.0)
-    # "displacement": the decoder emits per-step displacements that are summed into
-    # positions (a constant output is constant velocity); "position": positions directly
-    output: str = "displacement"
+    # "cv_residual" (default): the decoder emits per-step displacements whose sums correct the
+    # constant-velocity Kalman filter's extrapolation of the history (a zero output is the CV
+    # baseline); "displacement" (the paper's form): the summed displacements are the positions
+    # (a constant output is constant velocity); "position": positions directly
+    output: str = "cv_residual"
+    # encoder input per history point: "position" (the paper's (x, y)) or "position_velocity"
+    # (x, y and the finite-difference velocity, scaled like the positions)
+    enc_input: str = "position"
+    # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
+    # also be layer-normalised before the concatenation so that no branch drowns the others
+    fuse_norm: str = "batch"
+    branch_norm: bool = False
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -62,8 +74,12 @@ class ModelConfig:
             raise ValueError(f"unknown graph {self.graph!r}; valid: star, full")
         if self.decoder not in ("repeat", "autoregressive"):
             raise ValueError(f"unknown decoder {self.decoder!r}; valid: repeat, autoregressive")
-        if self.output not in ("displacement", "position"):
-            raise ValueError(f"unknown output {self.output!r}; valid: displacement, position")
+        if self.output not in OUTPUT_KINDS:
+            raise ValueError(f"unknown output {self.output!r}; valid: {', '.join(OUTPUT_KINDS)}")
+        if self.enc_input not in ENC_INPUTS:
+            raise ValueError(f"unknown encoder input {self.enc_input!r}; valid: {', '.join(ENC_INPUTS)}")
+        if self.fuse_norm not in FUSE_NORMS:
+            raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
         if not (self.use_traj or self.social != "none" or self.use_info):
             raise ValueError("at least one of x_traj, x_social and x_info must be on")
 
@@ -85,10 +101,10 @@ class TrajectoryModel(nn.Module):
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
         if cfg.needs_neighbours:
             # one pass of the shared LSTM over targets and the neighbour budget together
-            enc = encoder(jnp.concatenate([batch.hist, batch.nbr_hist]) / scale)
+            enc = encoder(encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input))
             target_enc, nbr_enc = enc[:b], enc[b:]
         else:
-            target_enc, nbr_enc = encoder(batch.hist / scale), None
+            target_enc, nbr_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input)), None
         feats = []
         if cfg.use_traj:
             feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
@@ -102,22 +118,40 @@ class TrajectoryModel(nn.Module):
         if cfg.use_info:
             feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, name="gcn")(
                 target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask))
+        if cfg.branch_norm:
+            feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
         x = jnp.concatenate(feats, axis=-1)
         if cfg.fuse_dim:
-            # a linear projection of the fused encoding, batch-normalised, then the activation:
+            # a linear projection of the fused encoding, normalised, then the activation:
             # normalising raw branch outputs (many near-constant LeakyReLU units) made the
             # running statistics of eval mode drift far from the batch statistics of training
             x = nn.Dense(cfg.fuse_dim, name="fuse")(x)
-        if cfg.batch_norm:
+        if cfg.fuse_norm == "batch":
             x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3, name="bn")(
                 x, mask=batch.sample_mask[:, None])
+        elif cfg.fuse_norm == "layer":
+            x = nn.LayerNorm(epsilon=1e-3, name="ln")(x)
         if cfg.fuse_dim:
             x = leaky_relu(x)
         if cfg.dropout > 0:
             x = nn.Dropout(cfg.dropout, deterministic=not train)(x)
         out = Decoder(cfg.dec_dim, 25, cfg.decoder, name="decoder")(x)
-        if cfg.output == "displacement":
-            out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
-        else:
-            out = out * scale
+        if cfg.output == "position":
+            return out * scale
+        out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
+        if cfg.output == "cv_residual":
+            out = out + ConstantVelocityKF(steps=out.shape[1])(batch)
         return out
+
+
+def encoder_input(hist: Array, scale: Array, kind: str) -> Array:
+    """Per-point encoder input [V, T, 2 or 4] from histories [V, T, 2] in feet.
+
+    "position": the scaled positions; "position_velocity": also the scaled displacement
+    since the previous point (0 at the first point), times 10 so that it is of order one.
+    """
+    x = hist / scale
+    if kind == "position":
+        return x
+    d = jnp.concatenate([jnp.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], axis=1) * 10.0
+    return jnp.concatenate([x, d], axis=-1)

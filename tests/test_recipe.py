@@ -1,0 +1,152 @@
+"""What the training recipe promises: the schedule's rate, the parameter average that is
+evaluated and saved, the constant-velocity residual output and the encoder's velocity input."""
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.models import create_model, model_config
+from gisnet_jax.train import (TrainConfig, eval_variables, init_state, learning_rate, make_optimizer,
+                              make_train_step, restore_variables, train_and_evaluate)
+
+
+def test_cosine_schedule_matches_its_definition():
+    cfg = TrainConfig(lr=2e-3, schedule="cosine", warmup_steps=100, lr_end_frac=0.05)
+    total = 1100
+    lr = learning_rate(cfg, total)
+
+    def by_hand(step):
+        if step < 100:
+            return 2e-3 * step / 100
+        frac = min((step - 100) / (total - 100), 1.0)
+        end = 2e-3 * 0.05
+        return end + (2e-3 - end) * 0.5 * (1 + math.cos(math.pi * frac))
+
+    for step in (0, 50, 100, 350, 600, 1099, 1100, 1500):
+        assert float(lr(step)) == pytest.approx(by_hand(step), rel=1e-5, abs=1e-9), step
+    assert float(lr(100)) == pytest.approx(2e-3) and float(lr(total)) == pytest.approx(1e-4)
+    assert learning_rate(TrainConfig(lr=3e-4, schedule="constant"), total) == 3e-4  # the paper's plain Adam
+
+
+def test_the_optimizer_steps_with_the_scheduled_rate(prepared):
+    """Adam's first update is lr * sign(grad) (to its epsilon): with warm-up it is 0 at step 0."""
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config("v_lstm", dropout=0.0, fuse_norm="none"))
+    for warmup, expect in ((0, 1e-3), (10, 0.0)):
+        cfg = TrainConfig(schedule="cosine", warmup_steps=warmup, clip_norm=1e9)
+        tx = make_optimizer(cfg, 100)
+        state = init_state(model, tx, b, 0)
+        before = jax.tree.map(np.asarray, state.params)
+        state, _ = make_train_step(model, tx)(state, b)
+        k0, k1 = before["decoder"]["out"]["bias"], np.asarray(state.params["decoder"]["out"]["bias"])
+        np.testing.assert_allclose(np.abs(k1 - k0), expect, rtol=1e-3, atol=1e-9)
+
+
+def test_ema_parameters_follow_their_definition(prepared):
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config("cs_lstm", dropout=0.0))
+    tx = make_optimizer(TrainConfig(schedule="constant"))
+    decay = 0.9
+    state = init_state(model, tx, b, 0, ema=decay)
+    step = make_train_step(model, tx, ema=decay)
+    ema = jax.tree.map(np.asarray, state.params)
+    for t in range(6):
+        state, _ = step(state, b)
+        d = min(decay, (1 + t) / (10 + t))
+        ema = jax.tree.map(lambda e, p: d * e + (1 - d) * np.asarray(p), ema, state.params)
+    jax.tree.map(lambda a, e: np.testing.assert_allclose(a, e, rtol=1e-5, atol=1e-7), state.ema_params, ema)
+    # the average is what gets evaluated, and it is not the raw parameters
+    assert eval_variables(state)["params"] is state.ema_params
+    diff = max(float(jnp.max(jnp.abs(a - p))) for a, p in zip(jax.tree.leaves(state.ema_params),
+                                                             jax.tree.leaves(state.params)))
+    assert diff > 1e-5
+    # without an average the raw parameters are evaluated
+    plain = init_state(model, tx, b, 0)
+    assert eval_variables(plain)["params"] is plain.params and jax.tree.leaves(plain.ema_params) == []
+
+
+def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
+    cfg = TrainConfig(model="cs_lstm", data_dir=str(synth_dir), batch_size=16, max_steps=20, eval_every=10,
+                      eval_batches=1, eval_batch_size=256, patience=100, ema=0.9, schedule="cosine",
+                      warmup_steps=5)
+    res = train_and_evaluate(cfg, tmp_path, log=lambda *a: None, progress=False)
+    from gisnet_jax.data.batching import iterate_batches
+    from gisnet_jax.train import batch_spec, build_model, load_data
+
+    prep, _, _ = load_data(cfg, log=lambda *a: None)
+    _, model = build_model(cfg)
+    spec = batch_spec(prep, cfg.eval_batch_size)
+    example = next(iterate_batches(prep, prep.split_indices("test")[:1], spec, shuffle=False))
+    best, meta = restore_variables(tmp_path, model, cfg, example)
+    # the restored "params" of the best checkpoint are the average, not the raw parameters
+    from gisnet_jax.train import _Checkpoints
+
+    ck = _Checkpoints(tmp_path, 3)
+    state = init_state(model, make_optimizer(cfg), example, cfg.seed, cfg.ema)
+    raw, _ = ck.restore(ck.best, jax.eval_shape(lambda: state))
+    ck.close()
+    jax.tree.map(np.testing.assert_array_equal, best["params"], raw.ema_params)
+    assert any(not np.array_equal(a, p) for a, p in zip(jax.tree.leaves(raw.ema_params),
+                                                        jax.tree.leaves(raw.params)))
+    # and the test split's predictions are those of the average
+    d = np.load(tmp_path / "predictions_test.npz")
+    batch = next(iterate_batches(prep, d["sample_index"][:64], spec, shuffle=False))
+    pred = np.asarray(model.apply(best, batch, train=False))[:64]
+    np.testing.assert_allclose(pred, d["pred"][:64], rtol=1e-4, atol=1e-3)
+    assert json.loads((tmp_path / "config.json").read_text())["config"]["ema"] == 0.9 and res["n_test"] > 0
+
+
+def test_cv_residual_with_a_silent_decoder_is_the_cv_filter(prepared):
+    b = small_batch(prepared[0], 8, moving=True)
+    model = create_model(model_config("gisnet", output="cv_residual"))
+    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    params = jax.tree.map(lambda x: x, v["params"])
+    params["decoder"]["out"] = jax.tree.map(jnp.zeros_like, params["decoder"]["out"])
+    out = model.apply({**v, "params": params}, b)
+    cv = create_model("cv").apply({}, b)
+    np.testing.assert_allclose(out, cv, rtol=1e-6, atol=1e-5)
+    # with the trained-from-scratch decoder it is a correction, not the filter itself
+    assert float(jnp.max(jnp.abs(model.apply(v, b) - cv))) > 1e-3
+
+
+def test_velocity_input_is_the_scaled_finite_difference():
+    from gisnet_jax.models.gisnet import encoder_input
+
+    t = np.arange(-15, 1, dtype=np.float32)[:, None] * 0.2
+    hist = np.hstack([0.5 * t, 60.0 * t])[None]  # 0.5 ft/s sideways, 60 ft/s ahead
+    scale = jnp.asarray([10.0, 100.0])
+    x = np.asarray(encoder_input(jnp.asarray(hist), scale, "position_velocity"))
+    assert x.shape == (1, 16, 4)
+    np.testing.assert_allclose(x[0, :, :2], hist[0] / [10.0, 100.0], rtol=1e-6)
+    np.testing.assert_allclose(x[0, 1:, 2:], np.broadcast_to([0.1, 1.2], (15, 2)), rtol=1e-4)  # 10 * 0.2 s * v / scale
+    np.testing.assert_array_equal(x[0, 0, 2:], 0.0)
+    np.testing.assert_allclose(encoder_input(jnp.asarray(hist), scale, "position"), hist / [10.0, 100.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("kw", [dict(fuse_norm="layer"), dict(fuse_norm="none"), dict(branch_norm=True),
+                                dict(enc_input="position_velocity")])
+def test_recipe_switches_keep_padding_invariance(prepared, kw):
+    """Extra neighbour padding changes no real output for the new switches."""
+    prep = prepared[0]
+    b1 = small_batch(prep, 8)
+    b2 = small_batch(prep, 8, budget=int(b1.nbr_mask.sum()) + 40)
+    model = create_model(model_config("gisnet", **kw))
+    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b1, train=False)
+    np.testing.assert_allclose(model.apply(v, b1), model.apply(v, b2), rtol=1e-5, atol=1e-4)
+
+
+def test_unknown_recipe_values_are_refused():
+    with pytest.raises(ValueError, match="valid: displacement, position, cv_residual"):
+        model_config("gisnet", output="velocity")
+    with pytest.raises(ValueError, match="valid: batch, layer, none"):
+        model_config("gisnet", fuse_norm="group")
+    from gisnet_jax.data.errors import GisnetError
+
+    with pytest.raises(GisnetError, match="valid: constant, cosine"):
+        learning_rate(dataclasses.replace(TrainConfig(), schedule="step"), 10)
