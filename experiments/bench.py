@@ -54,9 +54,10 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> float:
 
     b = synthetic_batch(batch, nbrs)
     model = create_model(model_config(model_name))
-    tx = make_optimizer(TrainConfig())
-    state = init_state(model, tx, b, 0)
-    step = make_train_step(model, tx)
+    cfg = TrainConfig()  # the default recipe: its schedule and parameter average
+    tx = make_optimizer(cfg, cfg.max_steps)
+    state = init_state(model, tx, b, 0, cfg.ema)
+    step = make_train_step(model, tx, cfg.ema)
     b = jax.device_put(b)
     for _ in range(5):
         state, m = step(state, b)
@@ -121,15 +122,37 @@ def bench_prepare(files: int, minutes: float) -> dict:
             "prepare_rows_per_s": round(d["rows"] / d["seconds"]), "prepare_peak_rss_mb": round(d["peak_mb"])}
 
 
+def run_reference(a) -> dict | None:
+    """The PyTorch reference's figures, or None (with one line saying why) when it cannot run;
+    the figures measured here are written either way."""
+    if not REFERENCE.exists():
+        print(f"reference skipped: {REFERENCE} is not there (it lives beside the project, in shared/bench)")
+        return None
+    try:
+        r = subprocess.run([a.torch_python, str(REFERENCE), "--model", a.model, "--batch", str(a.batch),
+                            "--nbrs", str(a.nbrs), "--steps", str(a.steps)], capture_output=True, text=True,
+                           timeout=1800)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        print(f"reference skipped: {a.torch_python} could not run it ({e})")
+        return None
+    if r.returncode != 0:
+        last = (r.stderr.strip().splitlines() or ["no output"])[-1]
+        print(f"reference skipped: it exited with status {r.returncode} ({last})")
+        return None
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", help="write the figures to this file")
-    p.add_argument("--model", default="gisnet", choices=["gisnet", "cs_lstm"])
-    p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--nbrs", type=int, default=12, help="neighbours per scene")
-    p.add_argument("--steps", type=int, default=30, help="timed training steps")
-    p.add_argument("--prepare-files", type=int, default=6, help="synthetic files for the preparation figure (0: skip)")
-    p.add_argument("--prepare-minutes", type=float, default=15.0)
+    p.add_argument("--model", default="gisnet", choices=["gisnet", "cs_lstm"], help="model to time (default gisnet)")
+    p.add_argument("--batch", type=int, default=128, help="training batch, scenes (default 128)")
+    p.add_argument("--nbrs", type=int, default=12, help="neighbours per scene (default 12)")
+    p.add_argument("--steps", type=int, default=30, help="timed training steps (default 30)")
+    p.add_argument("--prepare-files", type=int, default=6,
+                   help="synthetic files for the preparation figure, 0 skips it (default 6: about 8 M rows, "
+                        "generated once into the cache, about 0.9 GB)")
+    p.add_argument("--prepare-minutes", type=float, default=15.0, help="simulated minutes per file (default 15)")
     p.add_argument("--torch-python", help="python of a venv with torch, to run the PyTorch reference side by side")
     a = p.parse_args(argv)
     import jax
@@ -147,10 +170,8 @@ def main(argv=None):
         print(f"prepare: {out['prepare_rows']:,} rows in {out['prepare_seconds']} s "
               f"({out['prepare_rows_per_s']:,} rows/s), peak {out['prepare_peak_rss_mb']} MB", flush=True)
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    if a.torch_python:
-        r = subprocess.run([a.torch_python, str(REFERENCE), "--model", a.model, "--batch", str(a.batch),
-                            "--nbrs", str(a.nbrs), "--steps", str(a.steps)], capture_output=True, text=True, check=True)
-        ref = json.loads(r.stdout.strip().splitlines()[-1])
+    ref = run_reference(a) if a.torch_python else None
+    if ref is not None:
         out["torch_reference"] = ref
         out["speedup_vs_torch"] = {  # >1: this implementation is faster
             "train_samples_per_s": round(out["train_samples_per_s"] / ref["train_samples_per_s"], 2),
