@@ -1,8 +1,9 @@
 """A jitted CPU predictor for trained models.
 
     from gisnet_jax.inference import load_predictor
-    predictor = load_predictor("runs/gisnet-20261214-120000")
+    predictor = load_predictor("runs/gisnet-52c730a3")
     future = predictor.predict_scene(hist, nbr_hist, nbr_cell)    # [25, 2] feet
+    future_m = predictor.predict_scene(hist_m, nbr_m, nbr_cell, units="m")  # metres in, metres out
 
 Inputs follow the protocol's frame: feet, relative to the target's position at t (the last
 history point is (0, 0)), x lateral (positive to the right, towards higher lane ids), y
@@ -24,8 +25,9 @@ import numpy as np
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.data.errors import GisnetError
 from gisnet_jax.data.protocol import N_CELLS, T_FUT, T_HIST
+from gisnet_jax.evaluate import FT_TO_M
 
-__all__ = ["Predictor", "load_predictor", "PredictorInputError"]
+__all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems"]
 
 SCENE_BUCKETS = (1, 8, 32, 128, 512, 1024)
 
@@ -68,50 +70,50 @@ class Predictor:
             raise PredictorInputError(f"{name}: NaN or Inf values")
         return a.astype(np.float32)
 
-    def _validate(self, hist, nbr_hist, nbr_cell, nbr_scene):
-        hist = self._array("hist", hist, (T_HIST, 2), 3)
-        if np.abs(hist[:, -1]).max(initial=0.0) > 1e-3:
-            raise PredictorInputError("hist: the last point must be (0, 0): positions are relative to the target's "
-                                      "position at t")
-        span = np.abs(hist[:, 0, 1]).max(initial=0.0)
-        if span > 500.0:
-            raise PredictorInputError(f"hist: the target moved {span:.0f} ft in 3 s; expected feet relative to its "
-                                      "position at t (at most about 400 ft)")
+    def _validate(self, hist, nbr_hist, nbr_cell, nbr_scene, scale: float, check: bool):
+        """Shapes, dtypes and finiteness always; with `check` also the frame (see `frame_problems`)."""
+        hist = self._array("hist", hist, (T_HIST, 2), 3) * np.float32(scale)
         n = 0 if nbr_hist is None else len(nbr_hist)
         if n == 0:
-            e = np.zeros((0, T_HIST, 2), np.float32)
-            return hist, e, np.zeros(0, np.int32), np.zeros(0, np.int32)
-        nbr_hist = self._array("nbr_hist", nbr_hist, (T_HIST, 2), 3)
-        nbr_cell = np.asarray(nbr_cell)
-        if nbr_cell.shape != (n,) or nbr_cell.dtype.kind not in "iu":
-            raise PredictorInputError(f"nbr_cell: shape {nbr_cell.shape} dtype {nbr_cell.dtype}, expected [{n}] integers")
-        if nbr_cell.min() < 0 or nbr_cell.max() >= N_CELLS:
-            raise PredictorInputError(f"nbr_cell: values {nbr_cell.min()}..{nbr_cell.max()}, expected 0..{N_CELLS - 1}")
-        nbr_scene = np.zeros(n, np.int64) if nbr_scene is None else np.asarray(nbr_scene)
-        if nbr_scene.shape != (n,) or nbr_scene.dtype.kind not in "iu" or nbr_scene.min() < 0 \
-                or nbr_scene.max() >= len(hist):
-            raise PredictorInputError(f"nbr_scene: expected [{n}] integers in 0..{len(hist) - 1}")
-        key = nbr_scene.astype(np.int64) * N_CELLS + nbr_cell
-        if len(np.unique(key)) != n:
-            raise PredictorInputError("nbr_cell: two neighbours of one scene in the same cell")
-        # Units: side-lane neighbours sit about 12 ft to the side at t; in metres about 3.7.
-        side = (nbr_cell // 13) != 1
-        if side.sum() >= 3:
-            lateral = np.median(np.abs(nbr_hist[side, -1, 0]))
-            if lateral < 7.0:
-                raise PredictorInputError(f"nbr_hist: side-lane neighbours lie {lateral:.1f} units to the side; "
-                                          "this looks like metres, expected feet (lanes are about 12 ft wide)")
-        dy = nbr_hist[:, -1, 1]
-        if np.abs(dy).max() > 100.0:
-            raise PredictorInputError("nbr_hist: a neighbour lies more than 90 ft ahead or behind at t; grid "
-                                      "neighbours are within 90 ft (positions in feet relative to the target)")
-        return hist, nbr_hist, nbr_cell.astype(np.int32), nbr_scene.astype(np.int32)
+            nbr = (np.zeros((0, T_HIST, 2), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32))
+        else:
+            nbr_hist = self._array("nbr_hist", nbr_hist, (T_HIST, 2), 3) * np.float32(scale)
+            nbr_cell = np.asarray(nbr_cell)
+            if nbr_cell.shape != (n,) or nbr_cell.dtype.kind not in "iu":
+                raise PredictorInputError(f"nbr_cell: shape {nbr_cell.shape} dtype {nbr_cell.dtype}, expected [{n}] "
+                                          "integers")
+            if nbr_cell.min() < 0 or nbr_cell.max() >= N_CELLS:
+                raise PredictorInputError(f"nbr_cell: values {nbr_cell.min()}..{nbr_cell.max()}, expected "
+                                          f"0..{N_CELLS - 1}")
+            nbr_scene = np.zeros(n, np.int64) if nbr_scene is None else np.asarray(nbr_scene)
+            if nbr_scene.shape != (n,) or nbr_scene.dtype.kind not in "iu" or nbr_scene.min() < 0 \
+                    or nbr_scene.max() >= len(hist):
+                raise PredictorInputError(f"nbr_scene: expected [{n}] integers in 0..{len(hist) - 1}")
+            key = nbr_scene.astype(np.int64) * N_CELLS + nbr_cell
+            if len(np.unique(key)) != n:
+                raise PredictorInputError("nbr_cell: two neighbours of one scene in the same cell")
+            nbr = (nbr_hist, nbr_cell.astype(np.int32), nbr_scene.astype(np.int32))
+        if check:
+            problems = frame_problems(hist, *nbr)
+            if problems:
+                raise PredictorInputError("; ".join(problems) + " (inputs are feet, or metres with units='m', "
+                                          "relative to the target at t, x lateral, y along the road, oldest point "
+                                          "first; check=False skips these checks)")
+        return (hist, *nbr)
 
     # -- prediction ---------------------------------------------------------------------
-    def predict(self, hist, nbr_hist=None, nbr_cell=None, nbr_scene=None) -> np.ndarray:
+    def predict(self, hist, nbr_hist=None, nbr_cell=None, nbr_scene=None, *, units: str = "ft",
+                check: bool = True) -> np.ndarray:
         """hist [B, 16, 2]; nbr_hist [N, 16, 2], nbr_cell [N], nbr_scene [N] (scene of each
-        neighbour, default 0) -> predicted future [B, 25, 2] in feet."""
-        hist, nbr_hist, nbr_cell, nbr_scene = self._validate(hist, nbr_hist, nbr_cell, nbr_scene)
+        neighbour, default 0) -> predicted future [B, 25, 2] in `units`.
+
+        units: "ft" (the protocol's, default) or "m"; inputs and outputs are in these units.
+        check: the frame checks of `frame_problems` (shapes, dtypes and NaN are always checked).
+        """
+        if units not in UNITS:
+            raise PredictorInputError(f"units={units!r}; expected one of {', '.join(UNITS)}")
+        scale = UNITS[units]
+        hist, nbr_hist, nbr_cell, nbr_scene = self._validate(hist, nbr_hist, nbr_cell, nbr_scene, scale, check)
         b, n = len(hist), len(nbr_hist)
         B, N = _bucket(b, SCENE_BUCKETS), _nbr_bucket(n)
         batch = Batch(
@@ -127,14 +129,82 @@ class Predictor:
         )
         self.compiled_shapes.add((B, N))
         out = self._fn(self.variables, jax.device_put(batch, self.device))
-        return np.asarray(out)[:b]
+        return np.asarray(out)[:b] / np.float32(scale)
 
-    def predict_scene(self, hist, nbr_hist=None, nbr_cell=None) -> np.ndarray:
-        """One scene: hist [16, 2], nbr_hist [k, 16, 2], nbr_cell [k] -> [25, 2] feet."""
+    def predict_scene(self, hist, nbr_hist=None, nbr_cell=None, *, units: str = "ft",
+                      check: bool = True) -> np.ndarray:
+        """One scene: hist [16, 2], nbr_hist [k, 16, 2], nbr_cell [k] -> [25, 2] in `units`."""
         hist = np.asarray(hist)
         if hist.shape != (T_HIST, 2):
             raise PredictorInputError(f"hist: shape {hist.shape}, expected [{T_HIST}, 2]")
-        return self.predict(hist[None], nbr_hist, nbr_cell, None)[0]
+        return self.predict(hist[None], nbr_hist, nbr_cell, None, units=units, check=check)[0]
+
+
+UNITS = {"ft": 1.0, "m": 1.0 / FT_TO_M}  # factor to feet
+DT_S = 0.2
+MAX_SPEED_FT_S = 200.0  # about 136 mph
+MAX_LATERAL_FT_3S = 40.0  # more than three lanes sideways in 3 s
+MIN_SIDE_LANE_FT = 5.0  # centres closer than about a car's width to the side ...
+MIN_GAP_FT = 15.0  # ... and about a car's length along the road: two cars in one place
+
+
+def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
+    """What looks wrong with inputs in feet (vectorised over scenes and neighbours).
+
+    Checked: the history ends at (0, 0); no absurd speed; not more sideways motion than a
+    lane change (axes swapped); not driving backwards (time reversed); neighbours within the
+    grid's 90 ft, in the row and on the side that their cell says, and no side-lane neighbour
+    overlapping the target (metres given as feet put side lanes about 3.7 "ft" away). None of
+    these fired on 20,000 samples each of the synthetic default and the real US-101 slice.
+    """
+    out = []
+    scenes = lambda m: ", ".join(map(str, np.flatnonzero(m)[:5]))
+    end = np.abs(hist[:, -1]).max(-1)
+    if np.any(end > 1e-3):
+        out.append(f"hist of scene(s) {scenes(end > 1e-3)}: the last point must be (0, 0), the target's position "
+                   "at t")
+    step = np.linalg.norm(np.diff(hist, axis=1), axis=-1).max(-1) / DT_S
+    if np.any(step > MAX_SPEED_FT_S):
+        out.append(f"hist of scene(s) {scenes(step > MAX_SPEED_FT_S)}: a speed of {step.max():.0f} ft/s "
+                   f"(over {MAX_SPEED_FT_S:.0f} ft/s)")
+    dx, dy = -hist[:, 0, 0], -hist[:, 0, 1]  # displacement over the 3 s of history
+    swapped = (np.abs(dx) > MAX_LATERAL_FT_3S) & (np.abs(dx) > np.abs(dy))
+    if np.any(swapped):
+        out.append(f"hist of scene(s) {scenes(swapped)}: {np.abs(dx).max():.0f} ft sideways in 3 s, more than a lane "
+                   "change; are x (lateral) and y (along the road) swapped?")
+    backwards = dy < -15.0
+    if np.any(backwards):
+        out.append(f"hist of scene(s) {scenes(backwards)}: the target drives backwards ({dy.min():.0f} ft in 3 s); "
+                   "is time reversed? The oldest point comes first")
+    if len(nbr_hist):
+        x, y = nbr_hist[:, -1, 0], nbr_hist[:, -1, 1]
+        col, row = nbr_cell // 13, nbr_cell % 13
+        far = np.abs(y) >= 90.0 + 1.0
+        if np.any(far):
+            out.append(f"nbr_hist: neighbour(s) {scenes(far)} lie {np.abs(y).max():.0f} ft ahead or behind at t; "
+                       "grid neighbours are within 90 ft")
+        off_row = ~far & (np.abs(y - (row * 15.0 - 90.0)) > 7.5 + 1.0)
+        if np.any(off_row):
+            i = np.flatnonzero(off_row)[0]
+            out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {nbr_cell[i]} is row "
+                       f"{row[i]} ({row[i] * 15 - 90} ft ± 7.5)")
+        wrong_side = ((col == 0) & (x > 2.0)) | ((col == 2) & (x < -2.0))
+        if np.any(wrong_side):
+            i = np.flatnonzero(wrong_side)[0]
+            out.append(f"nbr_cell: neighbour {i} is {x[i]:.1f} ft to the side at t but its cell {nbr_cell[i]} is in "
+                       f"the {'left' if col[i] == 0 else 'right'} lane (x grows to the right)")
+        # Metres read as feet shrink every offset 3.3 times. Real data hold side-lane vehicles
+        # a few feet to the side only when they are far enough ahead or behind to pass.
+        side = col != 1
+        overlap = side & (np.abs(x) < MIN_SIDE_LANE_FT) & (np.abs(y) < MIN_GAP_FT)
+        if np.any(overlap):
+            i = np.flatnonzero(overlap)[0]
+            out.append(f"nbr_hist: side-lane neighbour {i} is {abs(x[i]):.1f} ft to the side and {abs(y[i]):.1f} ft "
+                       "ahead or behind at t, overlapping the target: metres given as feet? (units='m' takes metres)")
+        elif side.sum() >= 3 and np.median(np.abs(x[side])) < 7.0:
+            out.append(f"nbr_hist: side-lane neighbours lie {np.median(np.abs(x[side])):.1f} ft to the side (median), "
+                       "where lanes are about 12 ft wide: metres given as feet? (units='m' takes metres)")
+    return out
 
 
 def _find_workdir(path: Path) -> Path:

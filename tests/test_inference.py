@@ -1,0 +1,92 @@
+"""The predictor takes its units explicitly and refuses input that is out of its frame."""
+
+import jax
+import numpy as np
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.inference import Predictor, PredictorInputError
+from gisnet_jax.models import create_model, model_config
+
+FT = 0.3048
+
+
+@pytest.fixture(scope="module")
+def predictor(prepared):
+    mcfg = model_config("gisnet")
+    model = create_model(mcfg)
+    b = small_batch(prepared[0], 8)
+    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    return Predictor(model, variables, mcfg)
+
+
+def scene():
+    """README's example: 60 ft/s straight ahead, one neighbour in the right lane 30 ft ahead."""
+    t = np.arange(-15, 1)[:, None] * 0.2
+    hist = np.hstack([0 * t, 60.0 * t]).astype(np.float32)
+    nbr = (hist + [12.0, 30.0]).astype(np.float32)[None]
+    return hist, nbr, np.array([2 * 13 + 8])
+
+
+def test_a_plausible_scene_passes_and_metres_give_metres(predictor):
+    hist, nbr, cell = scene()
+    ft = predictor.predict_scene(hist, nbr, cell)
+    assert ft.shape == (25, 2) and np.all(np.isfinite(ft))
+    m = predictor.predict_scene(hist * FT, nbr * FT, cell, units="m")
+    np.testing.assert_allclose(m, ft * FT, rtol=1e-4, atol=1e-4)
+    alone = predictor.predict(hist[None] * FT, units="m")  # a lone target: the units say what it is
+    np.testing.assert_allclose(alone[0], predictor.predict(hist[None])[0] * FT, rtol=1e-4, atol=1e-4)
+    with pytest.raises(PredictorInputError, match="units='furlong'; expected one of ft, m"):
+        predictor.predict_scene(hist, units="furlong")
+
+
+@pytest.mark.parametrize("case, msg", [
+    ("metres_as_feet", "overlapping the target: metres given as feet"),
+    ("swapped", "sideways in 3 s.*swapped"),
+    ("reversed", "drives backwards.*time reversed"),
+    ("off_origin", r"last point must be \(0, 0\)"),
+    ("too_fast", "a speed of 300 ft/s"),
+    ("wrong_row", "30 ft ahead at t but its cell 28 is row 2"),
+    ("wrong_side", "in the left lane"),
+    ("side_lanes_in_metres", "median.*metres given as feet"),
+    ("beyond_grid", "lie 150 ft ahead or behind"),
+])
+def test_out_of_frame_input_is_refused_with_what_looks_wrong(predictor, case, msg):
+    hist, nbr, cell = scene()
+    if case == "metres_as_feet":
+        hist, nbr = hist * FT, nbr * FT
+    elif case == "swapped":
+        hist, nbr = hist[:, ::-1].copy(), nbr[:, :, ::-1].copy()
+        cell = np.array([1 * 13 + 7])  # the neighbour then sits 12 ft "ahead" in the own lane
+    elif case == "reversed":
+        hist = (hist[::-1] - hist[0]).astype(np.float32)
+        nbr = None
+    elif case == "off_origin":
+        hist = hist + 5.0
+    elif case == "too_fast":
+        hist, nbr = hist * 5.0, None
+    elif case == "wrong_row":
+        cell = np.array([2 * 13 + 2])
+    elif case == "wrong_side":
+        cell = np.array([0 * 13 + 8])
+    elif case == "side_lanes_in_metres":
+        offs = np.array([[-3.7, 40.0], [3.7, -60.0], [3.7, 75.0]], np.float32)  # metres-sized lanes, far apart
+        nbr = (hist[None] + offs[:, None]).astype(np.float32)
+        cell = np.array([0 * 13 + 9, 2 * 13 + 2, 2 * 13 + 11])
+    elif case == "beyond_grid":
+        nbr = (hist + [12.0, 150.0]).astype(np.float32)[None]
+        cell = np.array([2 * 13 + 12])
+    with pytest.raises(PredictorInputError, match=msg) as e:
+        predictor.predict_scene(hist, nbr, cell)
+    assert "check=False" in str(e.value)
+    # the documented escape for expert use
+    out = predictor.predict_scene(hist, nbr, cell, check=False)
+    assert out.shape == (25, 2)
+
+
+def test_shape_and_nan_checks_stay_on_without_the_frame_checks(predictor):
+    hist, nbr, cell = scene()
+    with pytest.raises(PredictorInputError, match="NaN"):
+        predictor.predict_scene(np.where(np.arange(16)[:, None] == 3, np.nan, hist), check=False)
+    with pytest.raises(PredictorInputError, match="two neighbours of one scene in the same cell"):
+        predictor.predict_scene(hist, np.concatenate([nbr, nbr]), np.r_[cell, cell], check=False)
