@@ -352,6 +352,11 @@ def _total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
     return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
 
 
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 60} min {seconds % 60:02d} s" if seconds >= 60 else f"{seconds} s"
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
     """Drops curve records past `step` (written before an interruption; they are redone)."""
     if path.exists():
@@ -465,10 +470,13 @@ def _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub,
     if meta.get("stopped") or step >= total:
         return state, meta
     bar = None
-    if progress:
+    if progress and sys.stderr.isatty():
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=total, initial=step, unit="step", desc=f"train {config.model}", dynamic_ncols=True)
+        # fits 80 columns: "gisnet  45%|███  | 675/1500 [01:10<01:25] ep 4, train 1.95 m, 9.6 st/s"
+        bar = tqdm(total=total, initial=step, desc=config.model, dynamic_ncols=True,
+                   bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}")
+    plain_every = max(25, (total // 20) // 25 * 25)  # without a bar: a plain line every ~5% of training
     t_last, s_last = time.perf_counter(), step
     loss_window = []
     try:
@@ -498,8 +506,11 @@ def _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub,
                        "train_rmse_m": float(np.sqrt(losses.mean()) * FT_TO_M), "steps_per_s": round(sps, 2)}
                 if bar is not None:
                     bar.update(step - bar.n)
-                    bar.set_postfix(epoch=meta["epoch"], loss=f"{rec['loss_ft2']:.2f}", rmse_m=f"{rec['train_rmse_m']:.3f}",
-                                    sps=f"{sps:.1f}")
+                    bar.set_postfix_str(f"ep {meta['epoch']}, train {rec['train_rmse_m']:.2f} m, {sps:.1f} st/s")
+                elif step % plain_every == 0 and step % config.eval_every != 0:
+                    left = (total - step) / max(sps, 1e-9)
+                    log(f"step {step}/{total}, epoch {meta['epoch']}: train RMSE {rec['train_rmse_m']:.2f} m, "
+                        f"{sps:.1f} steps/s, about {_duration(left)} left")
                 if step % config.eval_every == 0 or step == total:
                     state = state.replace(batch_stats=recompute_bn(eval_variables(state), bn_batches))
                     variables = eval_variables(state)
@@ -522,12 +533,12 @@ def _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub,
                     if improved:
                         ckpt.save(ckpt.best, step, state, dict(meta))
                     ckpt.wait()
+                    line = (f"step {step}/{total}: train {rec['train_rmse_m']:.2f} m, val 1-5 s "
+                            f"{' '.join(f'{x:.2f}' for x in val['rmse_m'])} m" + (" (best)" if improved else ""))
                     if bar is None:
-                        log(f"step {step}/{total}: loss {rec['loss_ft2']:.2f} ft^2, val mean RMSE {v:.3f} m")
+                        log(f"{line}, {sps:.1f} steps/s, about {_duration((total - step) / max(sps, 1e-9))} left")
                     else:
-                        bar.write(f"step {step}/{total}: train RMSE {rec['train_rmse_m']:.3f} m, "
-                                  f"val RMSE {' '.join(f'{x:.2f}' for x in val['rmse_m'])} m"
-                                  + (" (best)" if improved else ""))
+                        bar.write(line)
                     if stop:
                         _log_jsonl(metrics_path, rec)
                         log(f"early stopping at step {step}: no validation improvement in {config.patience} evaluations")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -131,9 +132,9 @@ def iterate_batches(prep: Prepared, indices: np.ndarray, spec: BatchSpec, *, see
     """Yields the batches of one epoch, from batch number `start` on (to resume mid-epoch)."""
     plan = plan_batches(prep.nbr_counts(), epoch_order(indices, seed, epoch, shuffle), spec)
     it = range(start, len(plan))
-    if progress:
+    if progress and sys.stderr.isatty():  # a bar on a terminal only: redirected, its frames flood the log
         from tqdm.auto import tqdm
 
-        it = tqdm(it, desc=desc, total=len(plan), initial=start, unit="batch", leave=False)
+        it = tqdm(it, desc=desc, total=len(plan), initial=start, unit="batch", leave=False, dynamic_ncols=True)
     for i in it:
         yield make_batch(prep, plan[i], spec)
