@@ -27,9 +27,10 @@ def main(argv=None):
     p.add_argument("--models", nargs="+", default=list(DEFAULT_VARIANTS), choices=list(VARIANTS), metavar="VARIANT",
                    help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; all: {' '.join(VARIANTS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--eval-every", type=int, default=d.eval_every)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"scenes per batch (default {d.batch_size})")
+    p.add_argument("--eval-every", type=int, default=d.eval_every,
+                   help=f"steps between validation and checkpoints (default {d.eval_every})")
+    p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
     a = p.parse_args(argv)
     base = TrainConfig(data_dir=a.data_dir, synthetic_minutes=a.synthetic_minutes,
                        neighbours_all_splits=a.neighbours_all_splits, merge_us101_lanes=not a.keep_us101_lanes,

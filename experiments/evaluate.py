@@ -22,7 +22,7 @@ def main(argv=None):
     p.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
                    help="split to score; 'all' scores every sample (default test)")
     p.add_argument("--out", help="output JSON (default <workdir>/eval-<data>-<split>.json)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     res, out = evaluate_workdir(a.workdir, a.data_dir, a.split, a.out, progress=not a.no_progress)
     print(rmse_table_md([res], res["data"], res["options"]))

@@ -563,6 +563,7 @@ def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, 
         ckpt.close()
     if restored is None:
         raise GisnetError(f"{workdir}: no checkpoint saved yet")
+    meta = {**meta, "checkpoint": {"kind": "best" if mgr is ckpt.best else "latest", "step": int(restored.step)}}
     return eval_variables(restored), meta
 
 
@@ -610,13 +611,15 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     if len(idx) == 0:
         raise GisnetError(f"the {split} split of {data_desc} holds no samples")
     example = next(iterate_batches(prep, idx[:1], spec, shuffle=False))
+    checkpoint = None
     if is_trainable(mcfg):
-        variables, _ = restore_variables(workdir, model, config, example)
+        variables, meta = restore_variables(workdir, model, config, example)
+        checkpoint = meta["checkpoint"]
     else:
         variables = {}
     res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
     result = result_record(config, data_config, split, res, data_desc)
-    result["workdir"] = str(workdir)
+    result.update(workdir=str(workdir), checkpoint=checkpoint)
     if out is None:
         tag = Path(data_dir).expanduser().name if data_dir else "own"
         out = workdir / f"eval-{tag}-{split}.json"

@@ -67,6 +67,7 @@ def test_evaluate_recomputes_from_the_best_checkpoint(run_a, synth_dir, tmp_path
     again, out = evaluate_workdir(wd, log=lambda *a: None, progress=False)
     np.testing.assert_allclose(again["rmse_m"], res["rmse_m"], atol=1e-4)
     assert out.name == "eval-own-test.json" and (wd / "results.json").read_text() == before
+    assert again["checkpoint"] == {"kind": "best", "step": res["best_step"]}
     other = tmp_path / "other"
     from gisnet_jax.data.synthetic import make_synthetic
 
