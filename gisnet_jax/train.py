@@ -103,9 +103,11 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def run_name(self) -> str:
-        """<model>-<8 hex digits of the options>: the default workdir name, the same for the
-        same options, so that running the same command again resumes or reuses the run."""
-        return f"{self.model}-{hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:8]}"
+        """<model>-<8 hex digits of the options but the budget>: the default workdir name, the
+        same for the same options, so that running the same command again resumes or reuses
+        the run, and the same command with a larger --max-steps or --epochs extends it."""
+        opts = {k: v for k, v in self.to_dict().items() if k not in ("max_steps", "epochs")}
+        return f"{self.model}-{hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 @flax.struct.dataclass
@@ -283,14 +285,29 @@ def _git_commit() -> str | None:
         return None
 
 
-def check_workdir_config(workdir: Path, config: TrainConfig) -> bool:
-    """True when resuming; raises ConfigMismatchError when the workdir's run had other options."""
+def _extends(old: dict, new: dict, diff: list) -> bool:
+    """True when `new` only gives the run a larger budget (--max-steps or --epochs)."""
+    if not diff or not set(diff) <= {"max_steps", "epochs"}:
+        return False
+    if old["max_steps"] is not None and new["max_steps"] is not None:
+        return new["max_steps"] > old["max_steps"] and old["epochs"] == new["epochs"]
+    if old["max_steps"] is None and new["max_steps"] is None:
+        return old["epochs"] is not None and new["epochs"] is not None and new["epochs"] > old["epochs"]
+    return False
+
+
+def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
+    """"new", "resume" or "extend" (the same run with a larger --max-steps or --epochs); raises
+    ConfigMismatchError when the workdir's run had other options."""
     path = workdir / "config.json"
     if not path.exists():
-        return False
+        return "new"
     saved = json.loads(path.read_text())
     old, new = train_config_from_dict(saved.get("config", {})).to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    extend = _extends(old, new, diff)
+    if extend:
+        diff = []
     if not diff and "model_config" in saved:  # the same switches may resolve to other model defaults
         as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
         old_m, new_m = as_json(config_from_dict(saved["model_config"])), as_json(build_model(config)[0])
@@ -302,8 +319,8 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> bool:
     if diff:
         desc = "; ".join(f"--{k.replace('_', '-')}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff)
         raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
-                                  "or the same options to resume")
-    return True
+                                  "or the same options to resume (a larger --max-steps or --epochs extends it)")
+    return "extend" if extend else "resume"
 
 
 class _Checkpoints:
@@ -352,6 +369,26 @@ def _total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
     return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
 
 
+def _record_extension(workdir: Path, config: TrainConfig) -> None:
+    """config.json takes the new budget and lists the old one under "extended"; the shorter
+    run's results.json is kept as results-<steps>-steps.json (it no longer describes the run)."""
+    path = workdir / "config.json"
+    saved = json.loads(path.read_text())
+    old = saved["config"]
+    results = workdir / "results.json"
+    kept = None
+    if results.exists():
+        steps = json.loads(results.read_text()).get("train_steps")
+        kept = workdir / f"results-{steps}-steps.json"
+        results.replace(kept)
+    saved.setdefault("extended", []).append(
+        {"from": {"max_steps": old.get("max_steps"), "epochs": old.get("epochs")},
+         "to": {"max_steps": config.max_steps, "epochs": config.epochs},
+         "previous_results": kept.name if kept else None, "date": time.strftime("%Y-%m-%d %H:%M:%S")})
+    saved["config"] = config.to_dict()
+    write_atomic_text(path, json.dumps(saved, indent=2))
+
+
 def _duration(seconds: float) -> str:
     seconds = int(round(seconds))
     return f"{seconds // 60} min {seconds % 60:02d} s" if seconds >= 60 else f"{seconds} s"
@@ -377,11 +414,13 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     """
     t_start = time.perf_counter()
     workdir = Path(workdir)
-    resuming = check_workdir_config(workdir, config)
-    if resuming and (workdir / "results.json").exists():
-        log(f"{workdir} holds this run, finished: reusing its results.json (a new --workdir trains anew)")
+    mode = check_workdir_config(workdir, config)
+    resuming = mode != "new"
+    if mode == "resume" and (workdir / "results.json").exists():
+        log(f"{workdir} holds this run, finished: reusing its results.json (a larger --max-steps or --epochs "
+            "trains it further; a new --workdir trains anew)")
         return json.loads((workdir / "results.json").read_text())
-    log(f"{'resuming the run in' if resuming else 'workdir:'} {workdir}")
+    log({"new": "workdir:", "resume": "resuming the run in", "extend": "extending the run in"}[mode] + f" {workdir}")
     mcfg, model = build_model(config)
     prep, manifest, data_desc = load_data(config, log=log)
     spec = batch_spec(prep, config.batch_size)
@@ -394,6 +433,8 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
         write_atomic_text(workdir / "config.json", json.dumps(
             {"config": config.to_dict(), "model_config": dataclasses.asdict(mcfg), "versions": _versions(),
              "git_commit": _git_commit(), "data": data_desc, "batch_spec": dataclasses.asdict(spec)}, indent=2))
+    if mode == "extend":
+        _record_extension(workdir, config)
     total = _total_steps(config, len(plan_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
                                                   spec)))
     tx = make_optimizer(config, total)
@@ -414,6 +455,8 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
             restored, m = ckpt.restore(ckpt.latest, jax.eval_shape(lambda: state))
             if restored is not None:
                 state, meta = restored, m
+                if mode == "extend":  # the early stop of the shorter run does not bind the longer one
+                    meta.update(stopped=False, bad_evals=0)
                 log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
                 _truncate_metrics(metrics_path, int(state.step))
         state, meta = _train_loop(config, model, tx, total, state, meta, prep, train_idx, val_sub, spec, eval_spec,

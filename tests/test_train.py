@@ -165,6 +165,24 @@ def test_default_workdir_follows_the_options():
     assert name() == name() and name().startswith("gisnet-")
     assert name("--seed", "1") != name() and name("--model", "cs_lstm").startswith("cs_lstm-")
     assert name("--ema", "0") != name()
+    assert name("--max-steps", "3000") == name()  # a larger budget extends the same run
+
+
+def test_a_larger_budget_extends_a_finished_run(synth_dir, tmp_path):
+    wd = tmp_path / "ext"
+    short = train_and_evaluate(tiny(synth_dir, max_steps=20), wd, log=lambda *a: None, progress=False)
+    logs = []
+    longer = train_and_evaluate(tiny(synth_dir, max_steps=40), wd, log=logs.append, progress=False)
+    assert any("extending the run" in str(m) for m in logs) and any("resuming from step 20" in str(m) for m in logs)
+    assert short["train_steps"] == 20 and longer["train_steps"] == 40
+    saved = json.loads((wd / "config.json").read_text())
+    assert saved["config"]["max_steps"] == 40
+    assert saved["extended"][0]["from"]["max_steps"] == 20 and saved["extended"][0]["to"]["max_steps"] == 40
+    assert json.loads((wd / saved["extended"][0]["previous_results"]).read_text()) == short
+    steps = [json.loads(x)["step"] for x in (wd / "metrics.jsonl").read_text().splitlines()]
+    assert steps == sorted(steps) and steps[-1] == 40
+    with pytest.raises(ConfigMismatchError, match="a larger --max-steps or --epochs extends it"):
+        train_and_evaluate(tiny(synth_dir, max_steps=10), wd, log=lambda *a: None, progress=False)
 
 
 def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
