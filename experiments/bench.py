@@ -5,6 +5,7 @@
 
 Measures, on this machine:
   train_samples_per_s        gisnet train steps, batch 128, 12 neighbours per scene
+  train_first_step_s         the first train step: tracing and compiling it
   infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor
   infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor
   prepare_rows_per_s         reading + protocol + cache of synthetic NGSIM-size input
@@ -46,7 +47,8 @@ def synthetic_batch(batch: int, nbrs: int, seed: int = 0):
                  np.arange(batch, dtype=np.int32))
 
 
-def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> float:
+def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[float, float]:
+    """(training samples/s, seconds of the first step: tracing and compiling it)."""
     import jax
 
     from gisnet_jax.models.factory import create_model, model_config
@@ -59,44 +61,62 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> float:
     state = init_state(model, tx, b, 0, cfg.ema)
     step = make_train_step(model, tx, cfg.ema)
     b = jax.device_put(b)
-    for _ in range(5):
+    t = time.perf_counter()
+    state, m = step(state, b)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t
+    for _ in range(4):
         state, m = step(state, b)
     jax.block_until_ready(m)
     t = time.perf_counter()
     for _ in range(steps):
         state, m = step(state, b)
     jax.block_until_ready(m)
-    return steps * batch / (time.perf_counter() - t)
+    return steps * batch / (time.perf_counter() - t), compile_s
+
+
+def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
+    """Scenes that pass the predictor's frame checks: targets at 40-90 ft/s with some sideways
+    drift, each neighbour at the position its grid cell says, moving at its own speed."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(-15, 1, dtype=np.float32) * 0.2
+    v = rng.uniform(40, 90, (batch, 1, 1)) * np.array([0.0, 1.0]) + rng.normal(0, 1.0, (batch, 1, 2)) * [1, 0]
+    hist = (v * t[None, :, None]).astype(np.float32)
+    free = np.delete(np.arange(39), 13 + 6)  # the target's own cell holds no neighbour
+    cells = np.concatenate([np.sort(rng.permutation(free)[:nbrs]) for _ in range(batch)]).astype(np.int32)
+    col, row = cells // 13, cells % 13
+    dy = np.clip(row * 15.0 - 90 + rng.uniform(-5, 5, len(cells)), -89, 89)
+    at_t = np.stack([(col - 1) * 12.0 + rng.uniform(-2, 2, len(cells)), dy], -1)
+    nv = rng.uniform(30, 90, (len(cells), 1, 1)) * np.array([0.0, 1.0])
+    nbr = (at_t[:, None, :] + (nv - np.repeat(v, nbrs, 0)) * t[None, :, None]).astype(np.float32)
+    return hist, nbr, cells, np.repeat(np.arange(batch), nbrs).astype(np.int32)
 
 
 def bench_infer(model_name: str, nbrs: int) -> dict:
+    """One-scene latency through `Predictor.predict_scene`, its input checks included, and
+    batch-1,024 throughput through `Predictor.predict`."""
     import jax
 
     from gisnet_jax.inference import Predictor
     from gisnet_jax.models.factory import create_model, model_config
 
     model = create_model(model_config(model_name))
-    b1 = synthetic_batch(1, nbrs, seed=1)
-    hist1 = b1.hist[0] - b1.hist[0, -1]
-    variables = model.init({"params": jax.random.PRNGKey(0)}, b1, train=False)
+    variables = model.init({"params": jax.random.PRNGKey(0)}, synthetic_batch(1, nbrs, seed=1), train=False)
     pred = Predictor(model, variables)
-    nbr1 = b1.nbr_hist * 10.0 + np.where((b1.nbr_cell // 13 == 1)[:, None, None], 0.0, 12.0)  # plausible feet
-    nbr1[:, -1, 1] = np.clip(nbr1[:, -1, 1], -80, 80)
+    hist1, nbr1, cell1, _ = plausible_scenes(1, nbrs, seed=1)
     for _ in range(20):
-        pred.predict_scene(hist1, nbr1, b1.nbr_cell)
+        pred.predict_scene(hist1[0], nbr1, cell1)
     lat = []
     for _ in range(200):
         t = time.perf_counter()
-        pred.predict_scene(hist1, nbr1, b1.nbr_cell)
+        pred.predict_scene(hist1[0], nbr1, cell1)
         lat.append(time.perf_counter() - t)
     lat.sort()
-    bb = synthetic_batch(1024, nbrs, seed=2)
-    hist = bb.hist - bb.hist[:, -1:]
-    nbr = np.tile(nbr1, (1024, 1, 1))
-    pred.predict(hist, nbr, bb.nbr_cell, bb.nbr_scene)
+    hist, nbr, cell, scene = plausible_scenes(1024, nbrs, seed=2)
+    pred.predict(hist, nbr, cell, scene)
     t = time.perf_counter()
     for _ in range(5):
-        pred.predict(hist, nbr, bb.nbr_cell, bb.nbr_scene)
+        pred.predict(hist, nbr, cell, scene)
     return {"infer_latency_ms_p50": round(lat[len(lat) // 2] * 1e3, 3),
             "infer_latency_ms_p99": round(lat[int(len(lat) * 0.99)] * 1e3, 3),
             "infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1)}
@@ -160,8 +180,10 @@ def main(argv=None):
     out = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
            "jax": jax.__version__, "backend": jax.default_backend(), "model": a.model, "batch": a.batch,
            "nbrs_per_scene": a.nbrs}
-    out["train_samples_per_s"] = round(bench_train(a.model, a.batch, a.nbrs, a.steps), 1)
-    print(f"train: {out['train_samples_per_s']} samples/s", flush=True)
+    sps, compile_s = bench_train(a.model, a.batch, a.nbrs, a.steps)
+    out["train_samples_per_s"], out["train_first_step_s"] = round(sps, 1), round(compile_s, 2)
+    print(f"train: {out['train_samples_per_s']} samples/s (first step, with its compile: {compile_s:.1f} s)",
+          flush=True)
     out.update(bench_infer(a.model, a.nbrs))
     print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
           f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)

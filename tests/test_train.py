@@ -329,3 +329,15 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", *args], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "resuming from step" in r.stdout and (wd / "results.json").exists()
+
+
+def test_bench_writes_its_figures_when_the_reference_cannot_run(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "experiments.bench", "--json", str(out), "--steps", "2",
+                        "--prepare-files", "0", "--torch-python", str(tmp_path / "no-such-python")],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert sum("reference skipped" in line for line in r.stdout.splitlines()) == 1, r.stdout
+    figures = json.loads(out.read_text())
+    assert figures["train_samples_per_s"] > 0 and figures["train_first_step_s"] > 0
+    assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures
