@@ -44,6 +44,7 @@ def _unroll_setting():
 
 
 UNROLL = _unroll_setting()
+BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "1"))
 
 
 def _cell(z, c):
@@ -100,7 +101,7 @@ def _lstm_bwd(saved, dhs):
         return (dz @ wh.T, dc * f), dz
 
     zero = jnp.zeros_like(h0)
-    (dh0, _), dz = jax.lax.scan(step, (zero, zero), (dhs, gx, h_prev, c_prev), reverse=True, unroll=UNROLL)
+    (dh0, _), dz = jax.lax.scan(step, (zero, zero), (dhs, gx, h_prev, c_prev), reverse=True, unroll=BWD_UNROLL)
     dwh = jnp.einsum("tvh,tvk->hk", h_prev, dz)
     return dz, dwh, dh0
 
