@@ -1,0 +1,64 @@
+"""Every command in README's bash blocks runs as written, with tiny budgets and data."""
+
+import itertools
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+# appended to each script's command line (argparse keeps the last value of a flag)
+TINY = {
+    "train_ngsim": ["--max-steps", "4", "--batch-size", "16", "--eval-every", "2", "--eval-batches", "1",
+                    "--no-progress"],
+    "ablation": ["--max-steps", "2", "--batch-size", "16", "--eval-every", "2", "--seeds", "0", "--no-progress"],
+    "make_synthetic": ["--minutes", "0.3"],
+    "prepare_ngsim": [],
+}
+
+
+def readme_commands() -> list[str]:
+    text = README.read_text()
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip()
+            if line and not line.startswith(("pip install", "python -m pytest")):
+                lines.append(line)
+    return lines
+
+
+def test_the_readme_has_the_commands_it_promises():
+    cmds = readme_commands()
+    assert any(c == "python -m experiments.train_ngsim" for c in cmds)  # the Quick start's main job
+    assert {c.split()[2] for c in cmds} >= {"experiments.train_ngsim", "experiments.prepare_ngsim",
+                                            "experiments.make_synthetic", "experiments.ablation"}
+    text = README.read_text()
+    assert "pip install -e '.[dev]'" in text and "python -m pytest" in text
+    ci = (README.parent / ".ci" / "run").read_text()
+    assert "pip install --quiet -e '.[dev]'" in ci and "python -m pytest" in ci
+
+
+@pytest.mark.parametrize("cmd", readme_commands())
+def test_readme_command_runs(cmd, synth_dir, tmp_path):
+    from gisnet_jax.ablation import VARIANTS
+
+    argv = shlex.split(cmd.replace("[", "").replace("]", ""))
+    script = argv[2].split(".")[1]
+    subst = {"~/ngsim/cache": str(tmp_path / "cache"), "~/ngsim": str(synth_dir), "../shared/ngsim": str(synth_dir),
+             "CACHE_DIR": str(tmp_path / "cache2"), "N": "1",
+             "DIR": str(tmp_path / "synthetic") if script == "make_synthetic" else str(synth_dir)}
+    argv = [subst.get(a, a) for a in argv]
+    if script == "ablation":  # every variant named exists; one of them is trained
+        names = list(itertools.takewhile(lambda a: not a.startswith("--"), argv[argv.index("--models") + 1:]))
+        assert names and set(names) <= set(VARIANTS), names
+        argv += ["--models", "cv", names[-1]]
+    if script in ("train_ngsim", "ablation") and "--data-dir" not in argv:
+        argv += ["--data-dir", str(synth_dir)]
+    argv = [sys.executable if a == "python" else a for a in argv] + TINY[script]
+    r = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, (cmd, r.stderr[-2000:])
