@@ -197,16 +197,13 @@ def _subtitle(res: dict, budget: dict | None = None) -> str:
 
 def _cv_on(prep, d):
     """CV's predictions and per-horizon RMSE on the samples of a predictions file."""
-    from gisnet_jax.data.batching import BatchSpec, iterate_batches, nbr_budget
-    from gisnet_jax.evaluate import HORIZON_STEPS, rmse_from_predictions
+    from gisnet_jax.data.batching import BatchSpec, nbr_budget
+    from gisnet_jax.evaluate import evaluate_split, make_eval_step
     from gisnet_jax.models import create_model
 
-    cv = create_model("cv")
     spec = BatchSpec(512, nbr_budget(prep.nbr_counts(), 512))
-    preds = [np.asarray(cv.apply({}, b))[: int(b.sample_mask.sum())]
-             for b in iterate_batches(prep, d["sample_index"], spec, shuffle=False)]
-    pred = np.concatenate(preds)
-    return pred, rmse_from_predictions(pred, d["fut"], d["mask"])[list(HORIZON_STEPS)]
+    res = evaluate_split(make_eval_step(create_model("cv")), {}, prep, d["sample_index"], spec, collect=True)
+    return res["pred"], res["rmse_m"]
 
 
 def plot_workdir(workdir: str | Path, log=print) -> list[Path]:

@@ -86,17 +86,14 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     displacements, trained the same way, measured 2.2 m at 0.2 s against CV's 0.28 m here,
     and after 1,500 steps on the synthetic default 0.50 m against 0.24 m.)"""
     wd, res = run_a
-    from gisnet_jax.data.batching import iterate_batches
-    from gisnet_jax.evaluate import rmse_from_predictions
+    from gisnet_jax.evaluate import evaluate_split, make_eval_step, rmse_from_predictions
     from gisnet_jax.models import create_model
     from gisnet_jax.train import batch_spec, load_data
 
     d = np.load(wd / "predictions_test.npz")
     prep, _, _ = load_data(tiny(synth_dir), log=lambda *a: None)
-    cv = create_model("cv")
-    preds = [np.asarray(cv.apply({}, b))[: int(b.sample_mask.sum())]
-             for b in iterate_batches(prep, d["sample_index"], batch_spec(prep, 256), shuffle=False)]
-    cv_rmse = rmse_from_predictions(np.concatenate(preds), d["fut"], d["mask"])
+    cv_rmse = evaluate_split(make_eval_step(create_model("cv")), {}, prep, d["sample_index"],
+                             batch_spec(prep, 256))["rmse_m_per_step"]
     ours = np.asarray(res["rmse_m_per_step"])
     np.testing.assert_allclose(ours, rmse_from_predictions(d["pred"], d["fut"], d["mask"]), atol=1e-4)
     assert ours[0] <= 1.15 * cv_rmse[0] and np.all(ours[:5] <= 2.0 * cv_rmse[:5]), (ours[:5], cv_rmse[:5])
