@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -57,14 +56,9 @@ def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIAN
         for seed in seeds:
             cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
             wd = workdir / f"{v}-seed{seed}"
-            if (wd / "results.json").exists() and (wd / "config.json").exists() and \
-                    json.loads((wd / "config.json").read_text())["config"] == cfg.to_dict():
-                res = json.loads((wd / "results.json").read_text())
-                log(f"{v} seed {seed}: done before, reusing {wd}/results.json")
-            else:
-                log(f"{v} seed {seed}: training in {wd}")
-                res = train_and_evaluate(cfg, wd, log=log, progress=progress)
-            runs.setdefault(v, []).append(res)
+            log(f"{v} seed {seed}: {wd}")
+            # a finished run is reused, an interrupted one resumed, a shorter one extended
+            runs.setdefault(v, []).append(train_and_evaluate(cfg, wd, log=log, progress=progress))
     summary = _summarise(runs)
     data = next(iter(runs.values()))[0]["data"]
     out = {"variants": summary, "seeds": list(seeds), "data": data,
