@@ -3,9 +3,10 @@
     python -m experiments.train_ngsim                       # GISNet on the synthetic default
     python -m experiments.train_ngsim --data-dir ~/ngsim --model cs_lstm --epochs 5
 
-Writes to --workdir (default runs/<model>-<hash of the options>): config.json, metrics.jsonl,
+Writes to --workdir (default runs/<model>-<hash of the options but the budget>): config.json, metrics.jsonl,
 checkpoints/ (latest few and best), results.json, rmse_table.md, predictions_test.npz.
-Run the same command again to resume after an interruption; a finished run's results are reused.
+Run the same command again to resume after an interruption; a finished run's results are reused,
+and the same command with a larger --max-steps or --epochs trains it further.
 """
 
 import argparse
@@ -13,7 +14,8 @@ import sys
 
 from gisnet_jax.cli import run_cli
 from gisnet_jax.models.factory import MODEL_NAMES
-from gisnet_jax.train import TrainConfig, train_and_evaluate
+from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, OUTPUT_KINDS
+from gisnet_jax.train import SCHEDULES, TrainConfig, train_and_evaluate
 
 
 def _bool(s: str) -> bool:
@@ -36,14 +38,14 @@ def add_ablation_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--graph", choices=["star", "full"], help="scene graph: star (paper) or fully connected")
     g.add_argument("--decoder", choices=["repeat", "autoregressive"], help="decoder input")
     g.add_argument("--dropout", type=float, help="dropout rate on the fused encoding (default 0.1)")
-    g.add_argument("--fuse-norm", choices=["batch", "layer", "none"],
+    g.add_argument("--fuse-norm", choices=FUSE_NORMS,
                    help="normalisation of the fused encoding: batch (paper), layer or none")
     g.add_argument("--branch-norm", type=_bool, metavar="on|off",
                    help="layer-normalise x_traj, x_social and x_info before they are concatenated")
-    g.add_argument("--output", choices=["displacement", "position", "cv_residual"],
+    g.add_argument("--output", choices=OUTPUT_KINDS,
                    help="decoder output: per-step displacements, positions, or displacements that correct the "
                         "constant-velocity extrapolation")
-    g.add_argument("--enc-input", choices=["position", "position_velocity"],
+    g.add_argument("--enc-input", choices=ENC_INPUTS,
                    help="encoder input per history point: (x, y) as in the paper, or also the velocity")
 
 
@@ -81,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=float, help="training epochs (used when --max-steps is not given)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"scenes per batch (default {d.batch_size})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate (default {d.lr:g})")
-    p.add_argument("--schedule", choices=["constant", "cosine"], default=d.schedule,
+    p.add_argument("--schedule", choices=SCHEDULES, default=d.schedule,
                    help=f"learning-rate schedule (default {d.schedule})")
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps,
                    help=f"linear warm-up steps of the cosine schedule (default {d.warmup_steps})")

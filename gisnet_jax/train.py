@@ -244,6 +244,9 @@ def make_bn_recompute(model):
     return recompute
 
 
+SCHEDULES = ("constant", "cosine")
+
+
 def learning_rate(config: TrainConfig, total_steps: int):
     """The learning rate as a function of the step (an optax schedule) or a constant."""
     if config.schedule == "constant":
@@ -252,7 +255,7 @@ def learning_rate(config: TrainConfig, total_steps: int):
         warm = min(config.warmup_steps, max(total_steps - 1, 0))
         return optax.warmup_cosine_decay_schedule(0.0 if warm else config.lr, config.lr, warm,
                                                   max(total_steps, warm + 1), config.lr * config.lr_end_frac)
-    raise GisnetError(f"unknown schedule {config.schedule!r}; valid: constant, cosine")
+    raise GisnetError(f"unknown schedule {config.schedule!r}; valid: {', '.join(SCHEDULES)}")
 
 
 def make_optimizer(config: TrainConfig, total_steps: int | None = None):
