@@ -229,41 +229,57 @@ def test_overfits_eight_scenes(name, prepared):
     assert final < 0.1 * first, (first, final)
 
 
-def test_unrolled_and_looped_lstm_agree():
-    from gisnet_jax.models import encoder
+@pytest.mark.parametrize("unroll", [1, True])
+def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, monkeypatch):
+    """The hand-written backward passes give the plain scan's values and gradients."""
+    from gisnet_jax.models import lstm
 
+    monkeypatch.setattr(lstm, "UNROLL", unroll)
     rng = np.random.default_rng(0)
-    gx = jnp.asarray(rng.normal(size=(16, 9, 32)).astype(np.float32))
-    wh = jnp.asarray(rng.normal(size=(8, 32)).astype(np.float32) * 0.3)
-    h0 = jnp.zeros((9, 8))
-    w = jnp.asarray(rng.normal(size=(16, 9, 8)).astype(np.float32))
-    outs = []
-    for unroll in (1, True):
-        old, encoder.UNROLL = encoder.UNROLL, unroll
-        try:
-            f = lambda gx, wh: jnp.sum(encoder.lstm_time_major(gx, wh, h0) * w)
-            outs.append((jax.jit(f)(gx, wh), jax.jit(jax.grad(f, argnums=(0, 1)))(gx, wh)))
-        finally:
-            encoder.UNROLL = old
-    np.testing.assert_allclose(outs[0][0], outs[1][0], rtol=1e-5)
-    for a, b in zip(outs[0][1], outs[1][1]):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+    normal = lambda *shape, s=1.0: jnp.asarray(rng.normal(size=shape).astype(np.float32) * s)
+    xs, wx, wh, b = normal(16, 9, 5), normal(5, 32, s=0.5), normal(8, 32, s=0.3), normal(32, s=0.1)
+    w = normal(9, 8)
+    got = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_final(*a) * w), argnums=(0, 1, 2, 3)))(xs, wx, wh, b)
+    want = jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_final_reference(*a) * w), argnums=(0, 1, 2, 3))(xs, wx, wh, b)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-5)
+    for a, r in zip(got[1], want[1]):
+        np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-6)
+
+    ge, whd, wd = normal(7, 24, s=0.5), normal(6, 24, s=0.3), normal(25, 7, 6)
+    got = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_repeat(*a, 25) * wd), argnums=(0, 1)))(ge, whd)
+    want = jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_repeat_reference(*a, 25) * wd), argnums=(0, 1))(ge, whd)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-5)
+    for a, r in zip(got[1], want[1]):
+        np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-6)
 
 
-def test_custom_lstm_gradient_equals_autodiff():
-    from gisnet_jax.models import encoder
+@pytest.mark.parametrize("name", ["gisnet", "cs_lstm"])
+def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeypatch):
+    """Loss, gradients and predictions of a whole model with the hand-written LSTM kernels
+    equal those of the same model with plain-scan LSTMs differentiated by JAX."""
+    from gisnet_jax.models import decoder, encoder, lstm
 
-    rng = np.random.default_rng(1)
-    gx = jnp.asarray(rng.normal(size=(5, 7, 16)).astype(np.float32))
-    wh = jnp.asarray(rng.normal(size=(4, 16)).astype(np.float32) * 0.5)
-    h0 = jnp.asarray(rng.normal(size=(7, 4)).astype(np.float32))
-    w = jnp.asarray(rng.normal(size=(5, 7, 4)).astype(np.float32))
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config(name))
+    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b)
 
-    def plain(gx, wh, h0):
-        _, hs = jax.lax.scan(lambda c, g: encoder.lstm_step(c, g, wh), (h0, jnp.zeros_like(h0)), gx)
-        return hs
+    def run():
+        def loss(params):
+            pred, _ = model.apply({**variables, "params": params}, b, train=True, mutable=["batch_stats"],
+                                  rngs={"dropout": jax.random.PRNGKey(2)})
+            return masked_mse(pred, b)
 
-    g1 = jax.grad(lambda *a: jnp.sum(encoder.lstm_time_major(*a) * w), argnums=(0, 1, 2))(gx, wh, h0)
-    g2 = jax.grad(lambda *a: jnp.sum(plain(*a) * w), argnums=(0, 1, 2))(gx, wh, h0)
-    for a, b in zip(g1, g2):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        return jax.jit(jax.value_and_grad(loss))(variables["params"]), jax.jit(model.apply)(variables, b)
+
+    (loss, grads), pred = run()
+    monkeypatch.setattr(encoder, "lstm_final", lstm.lstm_final_reference)
+    monkeypatch.setattr(decoder, "lstm_repeat", lstm.lstm_repeat_reference)
+    (loss_ref, grads_ref), pred_ref = run()
+    np.testing.assert_allclose(loss, loss_ref, rtol=1e-4)
+    np.testing.assert_allclose(pred, pred_ref, rtol=1e-4, atol=1e-4)
+    # float order differs, so compare on the scale of the whole gradient (the fuse layer's bias
+    # has a zero gradient in exact arithmetic: batch norm removes it)
+    scale = max(float(jnp.max(jnp.abs(r))) for r in jax.tree.leaves(grads_ref))
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        r = dict(jax.tree_util.tree_leaves_with_path(grads_ref))[path]
+        np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-4 * scale, err_msg=jax.tree_util.keystr(path))

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from gisnet_jax.models.encoder import UNROLL, lstm_step, lstm_time_major
+from gisnet_jax.models.lstm import UNROLL, lstm_repeat, lstm_step
 
 Array = jax.Array
 
@@ -31,8 +31,7 @@ class Decoder(nn.Module):
         ge = nn.Dense(4 * self.hidden, name="input")(enc)
         wh = self.param("recurrent", nn.initializers.orthogonal(), (self.hidden, 4 * self.hidden), enc.dtype)
         if self.mode == "repeat":
-            gx = jnp.broadcast_to(ge[None], (self.steps,) + ge.shape)
-            hs = lstm_time_major(gx, wh, jnp.zeros((b, self.hidden), enc.dtype))  # [T, B, H]
+            hs = lstm_repeat(ge, wh, self.steps)  # [T, B, H]
             return jnp.swapaxes(nn.Dense(2, name="out")(hs), 0, 1)
         wp = self.param("prev_point", nn.initializers.lecun_normal(), (2, 4 * self.hidden), enc.dtype)
         kernel = self.param("out_kernel", nn.initializers.lecun_normal(), (self.hidden, 2), enc.dtype)

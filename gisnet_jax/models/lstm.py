@@ -1,0 +1,173 @@
+"""LSTM recurrences with hand-written backward passes, and the plain references they equal.
+
+Two shapes of recurrence occur in the models:
+
+* `lstm_final`: the encoder. Raw inputs xs [T, V, F] (every vehicle of a batch), only the
+  final hidden state is used.
+* `lstm_repeat`: the decoder. The same input gates at every step (the fused encoding's
+  projection), every hidden state is used.
+
+Both compute each step's gates as one matmul and, in the backward pass, recompute the gates
+from the saved states and accumulate the weight gradients inside the loop. On XLA:CPU this
+is about twice as fast as autodiff of a scan, or as projecting all inputs at once: nothing of
+size [T, V, 4H] is materialised, and the per-step gradients are used while still in cache.
+`lstm_final_reference` and `lstm_repeat_reference` are the same functions through plain
+autodiff; tests hold the two to each other.
+
+Gates are ordered i, f, g, o, with one bias per gate.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+__all__ = ["lstm_step", "lstm_final", "lstm_repeat", "lstm_final_reference", "lstm_repeat_reference", "UNROLL"]
+
+
+def _unroll_setting():
+    """Forward unrolling: "full" (default) runs fastest on XLA:CPU for these short, fixed
+    sequences; a small integer (GISNET_LSTM_UNROLL=1) compiles about 2-3x faster."""
+    v = os.environ.get("GISNET_LSTM_UNROLL", "full")
+    return True if v == "full" else int(v)
+
+
+UNROLL = _unroll_setting()
+# backward passes: two steps per loop iteration measured fastest (of 1, 2, 4 and full)
+BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "2"))
+
+
+def _cell(z, c):
+    """Gate activations, new cell and hidden state. One tanh over all four gates (sigmoid(x)
+    = (1 + tanh(x / 2)) / 2): XLA:CPU then runs the activations as one fused loop."""
+    h = z.shape[-1] // 4
+    half = jnp.concatenate([jnp.full(2 * h, 0.5), jnp.ones(h), jnp.full(h, 0.5)]).astype(z.dtype)
+    t = jnp.tanh(z * half)
+    a = jnp.where(half < 1.0, 0.5 * t + 0.5, t)
+    i, f, g, o = a[..., :h], a[..., h:2 * h], a[..., 2 * h:3 * h], a[..., 3 * h:]
+    c_new = f * c + i * g
+    return (i, f, g, o), c_new, o * jnp.tanh(c_new)
+
+
+def _gate_grad(z, c_prev, dh, dc):
+    """From the gates' pre-activations z and the incoming (dh, dc): (dz, dc for the step before)."""
+    return _gate_grad_from(_cell(z, c_prev)[0], c_prev, dh, dc)
+
+
+def _gate_grad_from(gates, c_prev, dh, dc):
+    """The same from the gate activations (i, f, g, o)."""
+    i, f, g, o = gates
+    tc = jnp.tanh(f * c_prev + i * g)
+    dc = dc + dh * o * (1.0 - tc * tc)
+    dz = jnp.concatenate([dc * g * i * (1.0 - i), dc * c_prev * f * (1.0 - f), dc * i * (1.0 - g * g),
+                          dh * tc * o * (1.0 - o)], -1)
+    return dz, dc * f
+
+
+def lstm_step(carry, gx_t, wh):
+    """One step: carry (h, c), input gates gx_t [V, 4H] -> ((h, c), h)."""
+    h, c = carry
+    _, c, h = _cell(gx_t + h @ wh, c)
+    return (h, c), h
+
+
+# -- encoder: raw inputs, final state ---------------------------------------------------------
+
+@jax.custom_vjp
+def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
+    """xs [T, V, F], input kernel wx [F, 4H], recurrent kernel wh [H, 4H], bias b [4H] -> the
+    final hidden state [V, H], from zero initial states."""
+    return _final_fwd(xs, wx, wh, b)[0]
+
+
+def _final_fwd(xs, wx, wh, b):
+    w = jnp.concatenate([wx, wh])
+    h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
+
+    def step(carry, x):
+        h, c = carry
+        _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
+        return (h_new, c_new), (h, c)  # the state each step starts from, for the backward pass
+
+    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=UNROLL)
+    return h, (xs, w, b, h_prev, c_prev)
+
+
+def _final_bwd(saved, dh_last):
+    xs, w, b, h_prev, c_prev = saved
+    f = xs.shape[-1]
+
+    def step(carry, inp):
+        dh, dc, dw, db = carry
+        x, hp, cp = inp
+        xh = jnp.concatenate([x, hp], -1)
+        dz, dc = _gate_grad(xh @ w + b, cp, dh, dc)
+        dxh = dz @ w.T
+        return (dxh[:, f:], dc, dw + xh.T @ dz, db + dz.sum(0)), dxh[:, :f]
+
+    init = (dh_last, jnp.zeros_like(dh_last), jnp.zeros_like(w), jnp.zeros_like(b))
+    (_, _, dw, db), dxs = jax.lax.scan(step, init, (xs, h_prev, c_prev), reverse=True, unroll=BWD_UNROLL)
+    return dxs, dw[:f], dw[f:], db
+
+
+lstm_final.defvjp(_final_fwd, _final_bwd)
+
+
+def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
+    """`lstm_final` as a plain scan, differentiated by JAX."""
+    h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
+    (h, _), _ = jax.lax.scan(lambda carry, x: lstm_step(carry, x @ wx + b, wh), (h0, h0), xs)
+    return h
+
+
+# -- decoder: one input repeated, every state -------------------------------------------------
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def lstm_repeat(ge: Array, wh: Array, steps: int) -> Array:
+    """Input gates ge [B, 4H], the same at every step, recurrent kernel wh [H, 4H] -> hidden
+    states [steps, B, H], from zero initial states."""
+    return _repeat_fwd(ge, wh, steps)[0]
+
+
+def _repeat_fwd(ge, wh, steps):
+    h0 = jnp.zeros((ge.shape[0], wh.shape[0]), ge.dtype)
+
+    def step(carry, _):
+        h, c = carry
+        gates, c_new, h_new = _cell(ge + h @ wh, c)
+        return (h_new, c_new), (h_new, h, c, jnp.concatenate(gates, -1))
+
+    _, (hs, h_prev, c_prev, gates) = jax.lax.scan(step, (h0, h0), None, length=steps, unroll=UNROLL)
+    return hs, (wh, h_prev, c_prev, gates)
+
+
+def _repeat_bwd(steps, saved, dhs):
+    # with a batch of scenes (not of vehicles) the saved gates are small, and reading them
+    # back is cheaper than recomputing them
+    wh, h_prev, c_prev, gates = saved
+
+    def step(carry, inp):
+        dh, dc, dge, dwh = carry
+        dh_t, hp, cp, a = inp
+        dz, dc = _gate_grad_from(jnp.split(a, 4, axis=-1), cp, dh + dh_t, dc)
+        return (dz @ wh.T, dc, dge + dz, dwh + hp.T @ dz), None
+
+    zero = jnp.zeros_like(h_prev[0])
+    init = (zero, zero, jnp.zeros((zero.shape[0], wh.shape[1]), wh.dtype), jnp.zeros_like(wh))
+    (_, _, dge, dwh), _ = jax.lax.scan(step, init, (dhs, h_prev, c_prev, gates), reverse=True, unroll=BWD_UNROLL)
+    return dge, dwh
+
+
+lstm_repeat.defvjp(_repeat_fwd, _repeat_bwd)
+
+
+def lstm_repeat_reference(ge: Array, wh: Array, steps: int) -> Array:
+    """`lstm_repeat` as a plain scan, differentiated by JAX."""
+    h0 = jnp.zeros((ge.shape[0], wh.shape[0]), ge.dtype)
+    _, hs = jax.lax.scan(lambda carry, _: lstm_step(carry, ge, wh), (h0, h0), None, length=steps)
+    return hs
