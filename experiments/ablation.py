@@ -13,29 +13,20 @@ import sys
 
 from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, run_ablation
 from gisnet_jax.cli import run_cli
-from gisnet_jax.train import TrainConfig
-
-from experiments.train_ngsim import add_data_flags
+from gisnet_jax.training.config import add_flags, config_from_args
 
 
 def main(argv=None):
-    d = TrainConfig()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", required=True, help="folder of the sweep")
-    add_data_flags(p)
-    p.add_argument("--max-steps", type=int, default=d.max_steps, help=f"training steps per run (default {d.max_steps})")
     p.add_argument("--models", nargs="+", default=list(DEFAULT_VARIANTS), choices=list(VARIANTS), metavar="VARIANT",
                    help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; all: {' '.join(VARIANTS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"scenes per batch (default {d.batch_size})")
-    p.add_argument("--eval-every", type=int, default=d.eval_every,
-                   help=f"steps between validation and checkpoints (default {d.eval_every})")
+    add_flags(p, groups=("data", "train"), exclude=("seed",))
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
     a = p.parse_args(argv)
-    base = TrainConfig(data_dir=a.data_dir, synthetic_minutes=a.synthetic_minutes,
-                       neighbours_all_splits=a.neighbours_all_splits, merge_us101_lanes=not a.keep_us101_lanes,
-                       max_steps=a.max_steps, batch_size=a.batch_size, eval_every=a.eval_every)
-    run_ablation(base, a.workdir, a.models, a.seeds, progress=not a.no_progress)
+    # every variant and seed trains with these options; the variant's own switches go on top
+    run_ablation(config_from_args(a), a.workdir, a.models, a.seeds, progress=not a.no_progress)
     print(open(f"{a.workdir}/ablation.md").read())
 
 

@@ -52,7 +52,7 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
     import jax
 
     from gisnet_jax.models.factory import create_model, model_config
-    from gisnet_jax.train import TrainConfig, init_state, make_optimizer, make_train_step
+    from gisnet_jax.training import TrainConfig, init_state, make_optimizer, make_train_step
 
     b = synthetic_batch(batch, nbrs)
     model = create_model(model_config(model_name))
@@ -124,7 +124,7 @@ def bench_infer(model_name: str, nbrs: int) -> dict:
 
 def bench_prepare(files: int, minutes: float) -> dict:
     from gisnet_jax.data.synthetic import PERIOD_FILES, make_synthetic
-    from gisnet_jax.train import default_cache_root
+    from gisnet_jax.training import default_cache_root
 
     raw = default_cache_root() / f"bench-raw-{files}x{minutes:g}min"
     if not all((raw / PERIOD_FILES[i]).exists() for i in range(files)):

@@ -12,7 +12,7 @@ import sys
 
 from gisnet_jax.cli import run_cli
 from gisnet_jax.evaluate import rmse_table_md
-from gisnet_jax.train import evaluate_workdir
+from gisnet_jax.training import evaluate_workdir
 
 
 def main(argv=None):

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gisnet_jax.data.errors import GisnetError, write_atomic_text
-from gisnet_jax.evaluate import PUBLISHED, write_json
-from gisnet_jax.train import TrainConfig, train_and_evaluate
+from gisnet_jax.errors import GisnetError
+from gisnet_jax.io import write_atomic_text, write_json
+from gisnet_jax.evaluate import PUBLISHED
+from gisnet_jax.training import TrainConfig, train_and_evaluate
 
 __all__ = ["VARIANTS", "run_ablation", "ablation_markdown"]
 

@@ -6,7 +6,7 @@ import os
 import shlex
 import sys
 
-from gisnet_jax.data.errors import GisnetError
+from gisnet_jax.errors import GisnetError
 
 __all__ = ["run_cli"]
 

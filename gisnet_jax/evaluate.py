@@ -7,9 +7,6 @@ over samples, not a mean of per-sample roots.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -106,17 +103,3 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
     return ("# RMSE (m) at 1-5 s\n\n" + head + "\n".join(lines) + "\n\n"
             f"This run: data {data_desc}; options: {opts}.\n\n"
             "Published rows are the paper's numbers on real NGSIM and are not comparable with runs on other data.\n")
-
-
-def write_json(path: Path, obj) -> None:
-    from gisnet_jax.data.errors import write_atomic_text
-
-    write_atomic_text(Path(path), json.dumps(obj, indent=2, default=_jsonable))
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(type(o))

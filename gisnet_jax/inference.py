@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from gisnet_jax.data.batching import Batch
-from gisnet_jax.data.errors import GisnetError
+from gisnet_jax.errors import GisnetError
 from gisnet_jax.data.protocol import N_CELLS, T_FUT, T_HIST
 from gisnet_jax.evaluate import FT_TO_M
 
@@ -207,25 +207,16 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
     return out
 
 
-def _find_workdir(path: Path) -> Path:
-    for p in [path, *path.parents]:
-        if (p / "config.json").exists():
-            return p
-    raise GisnetError(f"{path}: no config.json here or above; expected a training workdir or a checkpoint in one")
-
-
 def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     """A predictor with the best checkpoint of a workdir (or the given checkpoint step folder)."""
-    import orbax.checkpoint as ocp
-
     from gisnet_jax.models.factory import config_from_dict, create_model, is_trainable
-    from gisnet_jax.train import eval_variables, init_state, make_optimizer, train_config_from_dict
+    from gisnet_jax.training import eval_variables, init_state, make_optimizer, open_checkpoint, train_config_from_dict
+    from gisnet_jax.training.checkpoints import find_workdir
 
     path = Path(workdir_or_checkpoint).expanduser().absolute()
     if not path.exists():
         raise GisnetError(f"{path}: no such workdir or checkpoint")
-    workdir = _find_workdir(path)
-    saved = json.loads((workdir / "config.json").read_text())
+    saved = json.loads((find_workdir(path) / "config.json").read_text())
     mcfg = config_from_dict(saved["model_config"])
     model = create_model(mcfg)
     dummy = Batch(np.zeros((1, T_HIST, 2), np.float32), np.zeros((1, T_FUT, 2), np.float32),
@@ -235,20 +226,5 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     tconf = train_config_from_dict(saved["config"])
     state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
     if is_trainable(mcfg):
-        if path == workdir:
-            ckdir = workdir / "checkpoints" / "best"
-            if not any(ckdir.glob("[0-9]*")):
-                ckdir = workdir / "checkpoints" / "latest"
-            mgr = ocp.CheckpointManager(ckdir.absolute(), item_names=("state", "meta"))
-            step = mgr.latest_step()
-        else:  # a step folder (or a manager folder) inside checkpoints/
-            mgr_dir = path.parent if path.name.isdigit() else path
-            mgr = ocp.CheckpointManager(mgr_dir.absolute(), item_names=("state", "meta"))
-            step = int(path.name) if path.name.isdigit() else mgr.latest_step()
-        if step is None:
-            raise GisnetError(f"{workdir}: no checkpoint saved yet")
-        restored = mgr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(jax.eval_shape(lambda: state))))
-        state = restored["state"]
-        mgr.close()
+        state = open_checkpoint(path, state)
     return Predictor(model, eval_variables(state), mcfg)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gisnet_jax.data.errors import GisnetError
+from gisnet_jax.errors import GisnetError
 
 __all__ = ["plot_workdir", "choose_scenes"]
 
@@ -232,7 +232,7 @@ def plot_workdir(workdir: str | Path, log=print) -> list[Path]:
         ppath = run / "predictions_test.npz"
         prep = d = cv_pred = None
         if ppath.exists():
-            from gisnet_jax.train import load_data, load_run_config
+            from gisnet_jax.training import load_data, load_run_config
 
             prep, _, _ = load_data(load_run_config(run)[0], log=lambda *a: None)
             d = np.load(ppath)

@@ -10,7 +10,7 @@ from conftest import small_batch
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.models import GCN, MODEL_NAMES, create_model, model_config
 from gisnet_jax.models.factory import is_trainable
-from gisnet_jax.train import TrainConfig, init_state, make_optimizer, make_train_step, masked_mse
+from gisnet_jax.training import TrainConfig, init_state, make_optimizer, make_train_step, masked_mse
 
 TRAINABLE = [m for m in MODEL_NAMES if m != "cv"]
 

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import small_batch
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.train import (TrainConfig, eval_variables, init_state, learning_rate, make_optimizer,
+from gisnet_jax.training import (TrainConfig, eval_variables, init_state, learning_rate, make_optimizer,
                               make_train_step, restore_variables, train_and_evaluate)
 
 
@@ -77,7 +77,7 @@ def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
                       warmup_steps=5)
     res = train_and_evaluate(cfg, tmp_path, log=lambda *a: None, progress=False)
     from gisnet_jax.data.batching import iterate_batches
-    from gisnet_jax.train import batch_spec, build_model, load_data
+    from gisnet_jax.training import batch_spec, build_model, load_data
 
     prep, _, _ = load_data(cfg, log=lambda *a: None)
     _, model = build_model(cfg)
@@ -85,12 +85,11 @@ def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
     example = next(iterate_batches(prep, prep.split_indices("test")[:1], spec, shuffle=False))
     best, meta = restore_variables(tmp_path, model, cfg, example)
     # the restored "params" of the best checkpoint are the average, not the raw parameters
-    from gisnet_jax.train import _Checkpoints
+    from gisnet_jax.training import CheckpointStore
 
-    ck = _Checkpoints(tmp_path, 3)
     state = init_state(model, make_optimizer(cfg), example, cfg.seed, cfg.ema)
-    raw, _ = ck.restore(ck.best, jax.eval_shape(lambda: state))
-    ck.close()
+    with CheckpointStore(tmp_path) as store:
+        raw, _ = store.restore_for_eval(state)
     jax.tree.map(np.testing.assert_array_equal, best["params"], raw.ema_params)
     assert any(not np.array_equal(a, p) for a, p in zip(jax.tree.leaves(raw.ema_params),
                                                         jax.tree.leaves(raw.params)))

@@ -10,8 +10,8 @@ import pytest
 
 from conftest import small_batch
 from gisnet_jax.inference import PredictorInputError, load_predictor
-from gisnet_jax.train import (ConfigMismatchError, TrainConfig, TrainingDivergedError, evaluate_workdir,
-                              train_and_evaluate)
+from gisnet_jax.errors import ConfigMismatchError, TrainingDivergedError
+from gisnet_jax.training import TrainConfig, evaluate_workdir, train_and_evaluate
 
 
 def tiny(synth_dir, **kw):
@@ -88,7 +88,7 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     wd, res = run_a
     from gisnet_jax.evaluate import evaluate_split, make_eval_step, rmse_from_predictions
     from gisnet_jax.models import create_model
-    from gisnet_jax.train import batch_spec, load_data
+    from gisnet_jax.training import batch_spec, load_data
 
     d = np.load(wd / "predictions_test.npz")
     prep, _, _ = load_data(tiny(synth_dir), log=lambda *a: None)
@@ -189,7 +189,7 @@ def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
         train_and_evaluate(cfg, wd, log=lambda *a: None, progress=False)
     assert "last good checkpoint" in str(e.value)
     # every checkpoint left behind restores to finite parameters
-    from gisnet_jax.train import restore_variables, build_model
+    from gisnet_jax.training import restore_variables, build_model
 
     _, model = build_model(cfg)
     import jax
@@ -199,7 +199,7 @@ def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
 
 
 def _prep(synth_dir):
-    from gisnet_jax.train import load_data
+    from gisnet_jax.training import load_data
 
     return load_data(tiny(synth_dir), log=lambda *a: None)[0]
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, epoch_order, nbr_budget, padding_fraction, plan_batches
-from gisnet_jax.data.errors import write_atomic_text
+from gisnet_jax.io import write_atomic_text
 from gisnet_jax.data.protocol import SPLITS, Prepared, ProtocolOptions, build_samples
 from gisnet_jax.data.reader import find_data_files, read_ngsim
 

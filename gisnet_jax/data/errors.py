@@ -1,16 +1,10 @@
-"""Errors of the data pipeline and small file helpers shared by its modules."""
+"""Errors of the data pipeline: which file, line or column, and what was expected."""
 
 from __future__ import annotations
 
-import os
-import tempfile
-from pathlib import Path
+from gisnet_jax.errors import GisnetError
 
-__all__ = ["GisnetError", "NGSIMFormatError", "DataAnomalyError", "write_atomic_text"]
-
-
-class GisnetError(ValueError):
-    """Base of the errors that run scripts report as one line, without a traceback."""
+__all__ = ["GisnetError", "NGSIMFormatError", "DataAnomalyError"]
 
 
 class NGSIMFormatError(GisnetError):
@@ -32,21 +26,3 @@ class NGSIMFormatError(GisnetError):
 
 class DataAnomalyError(NGSIMFormatError):
     """An anomaly inside otherwise valid data (duplicates, conflicts, gaps), raised under --strict."""
-
-
-def write_atomic_text(path: Path, text: str) -> Path:
-    """Writes `text` to a temporary file beside `path`, then renames it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gisnet_jax.data.errors import write_atomic_text
+from gisnet_jax.io import write_atomic_text
 
 __all__ = ["SimConfig", "simulate", "write_raw", "make_synthetic", "PERIOD_FILES"]
 

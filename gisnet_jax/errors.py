@@ -1,0 +1,17 @@
+"""The errors that run scripts report as one line, without a traceback."""
+
+from __future__ import annotations
+
+__all__ = ["GisnetError", "ConfigMismatchError", "TrainingDivergedError"]
+
+
+class GisnetError(ValueError):
+    """Base of the errors that run scripts report as one line, without a traceback."""
+
+
+class ConfigMismatchError(GisnetError):
+    """The workdir holds a run with other options."""
+
+
+class TrainingDivergedError(GisnetError):
+    """The loss became NaN or Inf."""

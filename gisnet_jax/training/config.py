@@ -1,0 +1,204 @@
+"""Every option of a training run (`TrainConfig`), and the command-line flags made from it.
+
+The flags of every run script come from the tables here, so an option is declared once:
+its `TrainConfig` field, and one row in `ABLATION_FLAGS`, `DATA_FLAGS` or `TRAIN_FLAGS`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+
+from gisnet_jax.data.protocol import ProtocolOptions
+from gisnet_jax.errors import GisnetError
+from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
+from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, OUTPUT_KINDS, SOCIAL_KINDS
+
+__all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
+
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every option of a training run; written to ``config.json`` in the workdir."""
+
+    model: str = "gisnet"
+    # ablation switches (None: the named model's own setting); see ABLATION_FLAGS
+    use_traj: bool | None = None
+    social: str | None = None
+    use_info: bool | None = None
+    gcn_layers: int | None = None
+    gcn_width: int | None = None
+    graph: str | None = None
+    decoder: str | None = None
+    dropout: float | None = None
+    fuse_norm: str | None = None
+    branch_norm: bool | None = None
+    output: str | None = None
+    enc_input: str | None = None
+    # data
+    data_dir: str | None = None  # None: the embedded synthetic default
+    synthetic_minutes: float = 5.0
+    synthetic_seed: int = 0
+    neighbours_all_splits: bool = False
+    merge_us101_lanes: bool = True
+    # optimisation
+    batch_size: int = 128
+    lr: float = 1e-3
+    # learning-rate schedule: "constant" (the paper's Adam at lr) or "cosine" (linear warm-up
+    # over warmup_steps, then cosine decay to lr * lr_end_frac at the last step)
+    schedule: str = "cosine"
+    warmup_steps: int = 100
+    lr_end_frac: float = 0.01
+    weight_decay: float = 0.0  # > 0: AdamW's decoupled weight decay
+    ema: float = 0.995  # decay of the parameter average that is evaluated and saved (0: the raw parameters)
+    clip_norm: float = 10.0
+    seed: int = 0
+    max_steps: int | None = 1500
+    epochs: float | None = None
+    eval_every: int = 150
+    eval_batches: int = 20  # validation batches (of eval_batch_size) per evaluation during training
+    eval_batch_size: int = 512
+    patience: int = 6  # evaluations without improvement before early stopping
+    bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
+    keep_checkpoints: int = 3
+
+    def __post_init__(self):
+        if self.schedule not in SCHEDULES:
+            raise GisnetError(f"unknown schedule {self.schedule!r}; valid: {', '.join(SCHEDULES)}")
+
+    def model_overrides(self) -> dict:
+        return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
+
+    def protocol(self) -> ProtocolOptions:
+        return ProtocolOptions(neighbours_all_splits=self.neighbours_all_splits,
+                               merge_us101_lanes=self.merge_us101_lanes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def run_name(self) -> str:
+        """<model>-<8 hex digits of the options but the budget>: the default workdir name, the
+        same for the same options, so that running the same command again resumes or reuses
+        the run, and the same command with a larger --max-steps or --epochs extends it."""
+        opts = {k: v for k, v in self.to_dict().items() if k not in ("max_steps", "epochs")}
+        return f"{self.model}-{hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:8]}"
+
+
+def build_model(config: TrainConfig):
+    """(ModelConfig, flax module) of a run."""
+    from gisnet_jax.models.factory import create_model
+
+    mcfg = model_config(config.model, **config.model_overrides())
+    return mcfg, create_model(mcfg)
+
+
+# Options added after the first workdirs were written, with the value that a run without
+# them had (so that an old workdir still resumes and rescores as it was trained).
+LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
+                       "ema": 0.0}
+
+
+def train_config_from_dict(d: dict) -> TrainConfig:
+    """The TrainConfig of a saved dict (config.json's config), old workdirs included."""
+    d = {**LEGACY_TRAIN_FIELDS, **d}
+    if "batch_norm" in d and "fuse_norm" not in d:
+        d["fuse_norm"] = legacy_fuse_norm(d["batch_norm"])
+    return TrainConfig(**{k: v for k, v in d.items() if k in TrainConfig.__dataclass_fields__})
+
+
+# -- flags --------------------------------------------------------------------------------------
+
+def on_off(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "on", "yes"):
+        return True
+    if v in ("0", "false", "off", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected on/off, got {s!r}")
+
+
+_ON_OFF = dict(type=on_off, metavar="on|off")
+
+# (flag, TrainConfig field, argparse keywords); the ablation switches default to None: the
+# named model's own setting
+ABLATION_FLAGS = (
+    ("--x-traj", "use_traj", dict(_ON_OFF, help="the target's own encoding")),
+    ("--x-social", "social", dict(choices=SOCIAL_KINDS,
+                                  help="social branch: none, conv (CS-LSTM), fc (S-LSTM), attention (NLS-LSTM)")),
+    ("--x-info", "use_info", dict(_ON_OFF, help="the GCN branch")),
+    ("--gcn-layers", "gcn_layers", dict(type=int, help="number of GCN layers (paper: 2)")),
+    ("--gcn-width", "gcn_width", dict(type=int, help="width of the GCN layers (paper: 64)")),
+    ("--graph", "graph", dict(choices=["star", "full"], help="scene graph: star (paper) or fully connected")),
+    ("--decoder", "decoder", dict(choices=["repeat", "autoregressive"], help="decoder input")),
+    ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
+    ("--fuse-norm", "fuse_norm", dict(choices=FUSE_NORMS,
+                                      help="normalisation of the fused encoding: batch (paper), layer or none")),
+    ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
+                                                       "they are concatenated")),
+    ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, or "
+                                                           "displacements that correct the constant-velocity "
+                                                           "extrapolation")),
+    ("--enc-input", "enc_input", dict(choices=ENC_INPUTS, help="encoder input per history point: (x, y) as in the "
+                                                               "paper, or also the velocity")),
+)
+
+DATA_FLAGS = (
+    ("--data-dir", "data_dir", dict(help="NGSIM file or folder (absent: synthetic US-101-like traffic, generated "
+                                         "once)")),
+    ("--synthetic-minutes", "synthetic_minutes", dict(type=float, help="simulated minutes of the synthetic default")),
+    ("--neighbours-all-splits", "neighbours_all_splits",
+     dict(action="store_true", help="neighbours from all vehicles (the reference drops those of other splits)")),
+    ("--keep-us101-lanes", "merge_us101_lanes",
+     dict(action="store_false", help="do not merge US-101 lanes >= 6 into lane 6")),
+)
+
+TRAIN_FLAGS = (
+    ("--max-steps", "max_steps", dict(type=int, help="training steps (or --epochs if given)")),
+    ("--epochs", "epochs", dict(type=float, help="training epochs (used when --max-steps is not given)")),
+    ("--batch-size", "batch_size", dict(type=int, help="scenes per batch")),
+    ("--lr", "lr", dict(type=float, help="Adam learning rate")),
+    ("--schedule", "schedule", dict(choices=SCHEDULES, help="learning-rate schedule")),
+    ("--warmup-steps", "warmup_steps", dict(type=int, help="linear warm-up steps of the cosine schedule")),
+    ("--weight-decay", "weight_decay", dict(type=float, help="AdamW weight decay; 0 is plain Adam")),
+    ("--ema", "ema", dict(type=float, help="decay of the parameter average that is evaluated and saved; 0 is off")),
+    ("--eval-batches", "eval_batches", dict(type=int, help="validation batches of 512 scenes per evaluation")),
+    ("--seed", "seed", dict(type=int, help="random seed")),
+    ("--eval-every", "eval_every", dict(type=int, help="steps between validation and checkpoints")),
+    ("--patience", "patience", dict(type=int, help="early stopping after this many evaluations without "
+                                                  "improvement")),
+)
+
+FLAG_GROUPS = {"data": DATA_FLAGS, "ablation": ABLATION_FLAGS, "train": TRAIN_FLAGS}
+
+
+def add_flags(p: argparse.ArgumentParser, groups=("data", "ablation", "train"), exclude=()) -> None:
+    """Adds the flags of `groups` (but those of the fields in `exclude`), with TrainConfig's
+    defaults in their help."""
+    d = TrainConfig()
+    titles = {"ablation": "ablation switches (default: the named model's own setting)"}
+    for group in groups:
+        target = p.add_argument_group(titles[group]) if group in titles else p
+        for flag, field, kw in FLAG_GROUPS[group]:
+            if field in exclude:
+                continue
+            kw = dict(kw)
+            default = getattr(d, field)
+            if group != "ablation" and kw.get("action") is None and default is not None:
+                kw["help"] += f" (default {default:g})" if isinstance(default, float) else f" (default {default})"
+            # unset flags keep the base config's value
+            kw["default"] = None if group == "ablation" else argparse.SUPPRESS
+            target.add_argument(flag, dest=field, **kw)
+
+
+def config_from_args(a: argparse.Namespace, base: TrainConfig | None = None, **fixed) -> TrainConfig:
+    """`base` (default TrainConfig()) with every flag that was given, then `fixed`."""
+    base = base or TrainConfig()
+    fields = set(TrainConfig.__dataclass_fields__)
+    given = {k: v for k, v in vars(a).items() if k in fields and v is not None}  # unset flags are absent or None
+    if "epochs" in given and "max_steps" not in given:
+        given["max_steps"] = None  # --epochs alone sets the budget
+    return dataclasses.replace(base, **{**given, **fixed})

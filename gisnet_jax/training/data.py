@@ -1,0 +1,41 @@
+"""Where a run's data come from: the prepared cache of --data-dir, or the synthetic default."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from gisnet_jax.data.batching import BatchSpec, nbr_budget
+from gisnet_jax.data.cache import prepare
+from gisnet_jax.data.synthetic import make_synthetic
+from gisnet_jax.training.config import TrainConfig
+
+__all__ = ["default_cache_root", "load_data", "batch_spec"]
+
+
+def default_cache_root() -> Path:
+    return Path(os.environ.get("GISNET_CACHE", Path.home() / ".cache" / "gisnet_jax"))
+
+
+def load_data(config: TrainConfig, log=print):
+    """Prepared data of the run: `config.data_dir`, or the synthetic default (generated once)."""
+    if config.data_dir:
+        src = Path(config.data_dir).expanduser()
+        tag = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:8]  # same-named folders stay apart
+        cache = default_cache_root() / "prepared" / f"{src.resolve().name or 'data'}-{tag}"
+        data_desc = str(src)
+    else:
+        tag = f"synthetic-us101-{config.synthetic_minutes:g}min-seed{config.synthetic_seed}"
+        src = default_cache_root() / tag / "raw"
+        if not (src / "trajectories-0750am-0805am.txt").exists():
+            log(f"generating the synthetic default ({config.synthetic_minutes:g} simulated minutes) into {src}")
+            make_synthetic(src, minutes=config.synthetic_minutes, seed=config.synthetic_seed)
+        cache = src.parent / "prepared"
+        data_desc = f"synthetic US-101-like traffic ({config.synthetic_minutes:g} min, seed {config.synthetic_seed})"
+    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.batch_size, log=log)
+    return prep, manifest, data_desc
+
+
+def batch_spec(prep, batch_size: int) -> BatchSpec:
+    return BatchSpec(batch_size, nbr_budget(prep.nbr_counts(), batch_size))

@@ -1,0 +1,288 @@
+"""The whole job of ``python -m experiments.train_ngsim``: `train_and_evaluate(config, workdir)`.
+
+Prepare the data (the synthetic default when no data are given), train with validation and
+early stopping, keep the latest and best checkpoints, then score the best one on the test
+split and write ``results.json``, ``rmse_table.md`` and the test predictions.
+
+The loop is flat: each periodic task is a small function of the fixed `Run` and the
+changing state: `_summarise` (the loss window, steps/s), `_validate`, `_judge` (best and
+early stopping), the checkpoint, and `_Progress` (a bar on a terminal, plain lines elsewhere).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch, plan_batches
+from gisnet_jax.data.protocol import Prepared
+from gisnet_jax.errors import GisnetError, TrainingDivergedError
+from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, rmse_table_md
+from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
+from gisnet_jax.models.factory import is_trainable
+from gisnet_jax.training.checkpoints import CheckpointStore
+from gisnet_jax.training.config import TrainConfig, build_model
+from gisnet_jax.training.data import batch_spec, load_data
+from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
+                                      make_train_step)
+from gisnet_jax.training.workdir import (check_workdir_config, record_extension, result_record, truncate_metrics,
+                                         write_run_config)
+
+__all__ = ["Run", "train_and_evaluate", "train_loop"]
+
+LOG_EVERY = 25  # steps between loss summaries in metrics.jsonl
+
+
+@dataclasses.dataclass
+class Run:
+    """What stays fixed while a run trains."""
+
+    config: TrainConfig
+    model: Any
+    tx: Any
+    prep: Prepared
+    spec: BatchSpec
+    eval_spec: BatchSpec
+    train_idx: np.ndarray
+    val_idx: np.ndarray  # the fixed, seeded validation subset scored during training
+    total: int  # the step training ends at
+    store: CheckpointStore
+    metrics_path: Path
+    log: Callable
+
+
+def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True,
+                       on_step=None) -> dict:
+    """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict.
+
+    `on_step(step, metrics)`, if given, is called after every training step.
+    """
+    t_start = time.perf_counter()
+    workdir = Path(workdir)
+    mode = check_workdir_config(workdir, config)
+    if mode == "resume" and (workdir / "results.json").exists():
+        log(f"{workdir} holds this run, finished: reusing its results.json (a larger --max-steps or --epochs "
+            "trains it further; a new --workdir trains anew)")
+        return json.loads((workdir / "results.json").read_text())
+    log({"new": "workdir:", "resume": "resuming the run in", "extend": "extending the run in"}[mode] + f" {workdir}")
+    mcfg, model = build_model(config)
+    prep, _, data_desc = load_data(config, log=log)
+    spec, eval_spec = batch_spec(prep, config.batch_size), batch_spec(prep, config.eval_batch_size)
+    train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
+    if len(train_idx) == 0 or len(test_idx) == 0:
+        raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
+    if mode == "new":  # the workdir is made only once the data are known to be usable
+        write_run_config(workdir, config, mcfg, data_desc, spec)
+    if mode == "extend":
+        record_extension(workdir, config)
+    total = total_steps(config, len(plan_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
+                                                 spec)))
+    tx = make_optimizer(config, total)
+    example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
+    state = init_state(model, tx, example, config.seed, config.ema)
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+    log(f"model {config.model} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
+        f"{len(test_idx):,} test samples; batch {spec.batch_size}, neighbour budget {spec.nbr_budget}")
+    val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.eval_batch_size])
+    with CheckpointStore(workdir, config.keep_checkpoints) as store:
+        run = Run(config, model, tx, prep, spec, eval_spec, train_idx, val_sub, total, store,
+                  workdir / "metrics.jsonl", log)
+        meta = {"best_step": None}
+        if is_trainable(mcfg):
+            state, meta = _resume(run, state, mode)
+            state, meta = train_loop(run, state, meta, progress, on_step)
+            if meta["best_step"] is not None:
+                state = store.restore_best(state, meta["best_step"])
+    res = evaluate_split(make_eval_step(model), eval_variables(state), prep, test_idx, eval_spec, collect=True,
+                         progress=progress, desc="test")
+    np.savez(workdir / "predictions_test.npz", pred=res["pred"], fut=res["fut"], mask=res["mask"],
+             sample_index=res["sample_index"])
+    results = result_record(config, config, "test", res, data_desc)
+    results.update(train_steps=int(state.step), best_step=meta["best_step"],
+                   seconds=round(time.perf_counter() - t_start, 1))
+    write_json(workdir / "results.json", results)
+    write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, results["options"]))
+    return results
+
+
+def total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
+    if config.max_steps is not None:
+        return int(config.max_steps)
+    return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
+
+
+def _resume(run: Run, state, mode: str):
+    """(state, meta) to start from: the latest checkpoint, or the fresh state at step 0."""
+    fresh = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False}
+    state, meta = run.store.restore_or_init(state)
+    if meta is None:
+        return state, fresh
+    if mode == "extend":  # the early stop of the shorter run does not bind the longer one
+        meta.update(stopped=False, bad_evals=0)
+    run.log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
+    truncate_metrics(run.metrics_path, int(state.step))
+    return state, meta
+
+
+def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None):
+    """Trains from `state` (at its step, at the loop position `meta`) to `run.total` steps or
+    the early stop; returns the final (state, meta)."""
+    step = int(state.step)
+    if meta.get("stopped") or step >= run.total:
+        return state, meta
+    cfg = run.config
+    train_step = make_train_step(run.model, run.tx, cfg.ema)
+    validator = _Validator(run)
+    batches = _Batches(run)
+    out = _Progress(run, step, progress)
+    window = []
+    try:
+        while step < run.total:
+            state, m = train_step(state, batches.next(meta))
+            step += 1
+            window.append(m["loss"])
+            if on_step is not None:
+                on_step(step, m)
+            evaluate = step % cfg.eval_every == 0 or step == run.total
+            if not (evaluate or step % LOG_EVERY == 0):
+                continue
+            rec = _summarise(run, window, step, meta, out)
+            window = []
+            stop = False
+            if evaluate:
+                state, val = validator(state, step)
+                improved, stop = _judge(meta, val, step, cfg.patience)
+                rec.update(val_rmse_m=[round(float(x), 4) for x in val], val_mean_rmse_m=round(float(np.mean(val)), 4))
+                run.store.save(step, state, meta, best=improved)
+                out.evaluation(step, rec, improved)
+            append_jsonl(run.metrics_path, rec)
+            if stop:
+                run.log(f"early stopping at step {step}: no validation improvement in {cfg.patience} evaluations")
+                break
+    finally:
+        out.close()
+        run.store.wait()
+    return state, meta
+
+
+class _Batches:
+    """The training batches in order, across epochs; `next(meta)` advances meta's position."""
+
+    def __init__(self, run: Run):
+        self.run, self.epoch, self.plan = run, None, None
+
+    def next(self, meta: dict):
+        r = self.run
+        while True:
+            if self.epoch != meta["epoch"]:
+                order = epoch_order(r.train_idx, r.config.seed, meta["epoch"], True)
+                self.epoch, self.plan = meta["epoch"], plan_batches(r.prep.nbr_counts(), order, r.spec)
+            if meta["batch"] < len(self.plan):
+                break
+            meta["epoch"], meta["batch"] = meta["epoch"] + 1, 0
+        batch = make_batch(r.prep, self.plan[meta["batch"]], r.spec)
+        meta["batch"] += 1
+        return batch
+
+
+class _Validator:
+    """Recomputes batch-norm statistics, then scores the validation subset (RMSE at 1-5 s)."""
+
+    def __init__(self, run: Run):
+        cfg = run.config
+        self.run, self.eval_step, self.recompute_bn = run, make_eval_step(run.model), make_bn_recompute(run.model)
+        bn_idx = np.sort(epoch_order(run.train_idx, cfg.seed, 1_000_005, True)[: cfg.bn_batches * cfg.eval_batch_size])
+        self.bn_batches = list(iterate_batches(run.prep, bn_idx, run.eval_spec, shuffle=False)) if cfg.bn_batches else []
+
+    def __call__(self, state, step: int):
+        state = state.replace(batch_stats=self.recompute_bn(eval_variables(state), self.bn_batches))
+        variables = eval_variables(state)
+        if not all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(variables["params"])):
+            raise TrainingDivergedError(f"the parameters became NaN or Inf at step {step}; the last good checkpoint "
+                                        f"in {self.run.store.latest.directory} is intact. Try a lower --lr")
+        val = evaluate_split(self.eval_step, variables, self.run.prep, self.run.val_idx, self.run.eval_spec)
+        return state, val["rmse_m"]
+
+
+def _summarise(run: Run, window: list, step: int, meta: dict, out: "_Progress") -> dict:
+    """The metrics.jsonl record of the steps since the last one; stops on a NaN or Inf loss."""
+    losses = np.asarray(jax.device_get(window))
+    if not np.all(np.isfinite(losses)):
+        raise TrainingDivergedError(f"the loss became {losses[~np.isfinite(losses)][0]} at or before step {step}; the "
+                                    f"last good checkpoint in {run.store.latest.directory} is intact. Try a lower --lr")
+    rec = {"step": step, "epoch": meta["epoch"], "loss_ft2": float(losses.mean()),
+           "train_rmse_m": float(np.sqrt(losses.mean()) * FT_TO_M), "steps_per_s": round(out.rate(step), 2)}
+    out.summary(step, rec)
+    return rec
+
+
+def _judge(meta: dict, val, step: int, patience: int) -> tuple[bool, bool]:
+    """Updates meta with the validation result: (improved, stop early)."""
+    v = float(np.mean(val))
+    improved = meta["best_val"] is None or v < meta["best_val"]
+    if improved:
+        meta.update(best_val=v, best_step=step, bad_evals=0)
+    else:
+        meta["bad_evals"] += 1
+    meta["stopped"] = meta["bad_evals"] >= patience
+    return improved, meta["stopped"]
+
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 60} min {seconds % 60:02d} s" if seconds >= 60 else f"{seconds} s"
+
+
+class _Progress:
+    """A progress bar on a terminal (80 columns); plain lines every ~5% of training otherwise."""
+
+    def __init__(self, run: Run, step: int, progress: bool):
+        self.run, self.bar = run, None
+        if progress and sys.stderr.isatty():
+            from tqdm.auto import tqdm
+
+            # fits 80 columns: "gisnet  45%|███  | 675/1500 [01:10<01:25] ep 4, train 1.95 m, 9.6 st/s"
+            self.bar = tqdm(total=run.total, initial=step, desc=run.config.model, dynamic_ncols=True,
+                            bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]"
+                                       "{postfix}")
+        self.plain_every = max(LOG_EVERY, (run.total // 20) // LOG_EVERY * LOG_EVERY)
+        self.t_last, self.s_last, self.sps = time.perf_counter(), step, 0.0
+
+    def rate(self, step: int) -> float:
+        """Steps per second since the last call."""
+        now = time.perf_counter()
+        self.sps = (step - self.s_last) / max(now - self.t_last, 1e-9)
+        self.t_last, self.s_last = now, step
+        return self.sps
+
+    def _left(self, step: int) -> str:
+        return _duration((self.run.total - step) / max(self.sps, 1e-9))
+
+    def summary(self, step: int, rec: dict) -> None:
+        if self.bar is not None:
+            self.bar.update(step - self.bar.n)
+            self.bar.set_postfix_str(f"ep {rec['epoch']}, train {rec['train_rmse_m']:.2f} m, {self.sps:.1f} st/s")
+        elif step % self.plain_every == 0 and step % self.run.config.eval_every != 0:
+            self.run.log(f"step {step}/{self.run.total}, epoch {rec['epoch']}: train RMSE {rec['train_rmse_m']:.2f} m, "
+                         f"{self.sps:.1f} steps/s, about {self._left(step)} left")
+
+    def evaluation(self, step: int, rec: dict, improved: bool) -> None:
+        line = (f"step {step}/{self.run.total}: train {rec['train_rmse_m']:.2f} m, val 1-5 s "
+                f"{' '.join(f'{x:.2f}' for x in rec['val_rmse_m'])} m" + (" (best)" if improved else ""))
+        if self.bar is None:
+            self.run.log(f"{line}, {self.sps:.1f} steps/s, about {self._left(step)} left")
+        else:
+            self.bar.write(line)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

@@ -1,0 +1,144 @@
+"""The train step: state, loss, optimiser and schedule, and batch-norm statistics.
+
+`make_train_step` jits one step of the whole model (forward, hand-written LSTM backward
+passes, clipping, Adam, the parameter average); `make_bn_recompute` gives the population
+batch-norm statistics that evaluation uses.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+
+from gisnet_jax.errors import GisnetError
+from gisnet_jax.evaluate import FT_TO_M
+from gisnet_jax.training.config import TrainConfig
+
+__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_bn_recompute",
+           "learning_rate", "make_optimizer"]
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any
+    ema_params: Any  # average of `params` that is evaluated and saved; {} when the average is off
+    batch_stats: Any
+    opt_state: Any
+    rng: jax.Array  # raw uint32[2] key; per-step keys are fold_in(rng, step)
+
+
+def init_state(model, tx, example_batch, seed: int, ema: float = 0.0) -> TrainState:
+    rng = jax.random.PRNGKey(seed)
+    p_rng, d_rng = jax.random.split(rng)
+    variables = jax.jit(lambda r, b: model.init(r, b, train=False))({"params": p_rng, "dropout": d_rng},
+                                                                     example_batch)
+    params = variables.get("params", {})
+    ema_params = jax.tree.map(jnp.copy, params) if ema > 0 else {}
+    return TrainState(step=jnp.array(0, jnp.int32), params=params, ema_params=ema_params,
+                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
+                      rng=jax.random.fold_in(rng, 1))
+
+
+def eval_variables(state: TrainState) -> dict:
+    """The variables that are evaluated, saved as best and used for inference."""
+    return {"params": state.ema_params if jax.tree.leaves(state.ema_params) else state.params,
+            "batch_stats": state.batch_stats}
+
+
+def masked_mse(pred, batch):
+    """Mean squared error (ft^2) over valid future steps of real scenes."""
+    mask = batch.fut_mask & batch.sample_mask[:, None]
+    err = jnp.sum((pred - batch.fut) ** 2, -1)
+    return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def make_train_step(model, tx, ema: float = 0.0):
+    """train_step(state, batch) -> (state, metrics); jitted, donating the state.
+
+    With ema > 0 the state also keeps an exponential moving average of the parameters,
+    with decay min(ema, (1 + step) / (10 + step)) so that early steps are not averaged in
+    for long.
+    """
+
+    def train_step(state: TrainState, batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+
+        def loss_fn(params):
+            variables = {"params": params, "batch_stats": state.batch_stats}
+            pred, updates = model.apply(variables, batch, train=True, rngs={"dropout": rng},
+                                        mutable=["batch_stats"])
+            return masked_mse(pred, batch), updates.get("batch_stats", state.batch_stats)
+
+        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        if ema > 0:
+            t = state.step.astype(jnp.float32)
+            d = jnp.minimum(ema, (1.0 + t) / (10.0 + t))
+            ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
+        else:
+            ema_params = state.ema_params
+        metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
+        return state.replace(step=state.step + 1, params=params, ema_params=ema_params, batch_stats=batch_stats,
+                             opt_state=opt_state), metrics
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_bn_recompute(model):
+    """Population batch-norm statistics for the current parameters ("precise BN").
+
+    The running averages that training keeps lag behind parameters that move quickly, and
+    eval mode then normalises with stale statistics. Before every evaluation and checkpoint
+    the statistics are recomputed over fixed training batches with the parameters frozen:
+    the mean of the batch means and the total variance.
+    """
+
+    @jax.jit
+    def batch_moments(variables, batch):
+        zeros = jax.tree.map(jnp.zeros_like, variables["batch_stats"])
+        _, upd = model.apply({**variables, "batch_stats": zeros}, batch, train=True, mutable=["batch_stats"],
+                             rngs={"dropout": jax.random.PRNGKey(0)})
+        return upd["batch_stats"]
+
+    def recompute(variables, batches, momentum: float = 0.9):
+        if not batches or not jax.tree.leaves(variables.get("batch_stats", {})):
+            return variables.get("batch_stats", {})
+        # with zero running statistics, one train-mode pass leaves (1 - momentum) * batch moment
+        moments = [jax.tree.map(lambda x: x / (1.0 - momentum), batch_moments(variables, b)) for b in batches]
+        stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *moments)
+
+        def population(node):
+            if set(node) == {"mean", "var"}:
+                m, v = node["mean"], node["var"]
+                return {"mean": m.mean(0), "var": (v + m ** 2).mean(0) - m.mean(0) ** 2}
+            return {k: population(x) for k, x in node.items()}
+
+        return population(stacked)
+
+    return recompute
+
+
+def learning_rate(config: TrainConfig, total_steps: int):
+    """The learning rate as a function of the step (an optax schedule) or a constant."""
+    if config.schedule == "constant":
+        return config.lr
+    if config.schedule == "cosine":
+        warm = min(config.warmup_steps, max(total_steps - 1, 0))
+        return optax.warmup_cosine_decay_schedule(0.0 if warm else config.lr, config.lr, warm,
+                                                  max(total_steps, warm + 1), config.lr * config.lr_end_frac)
+    raise GisnetError(f"unknown schedule {config.schedule!r}")
+
+
+def make_optimizer(config: TrainConfig, total_steps: int | None = None):
+    """Global-norm clipping, then Adam (AdamW with weight_decay > 0) at the schedule's rate.
+
+    `total_steps` is where the schedule ends (default: `config.max_steps`)."""
+    lr = learning_rate(config, total_steps or config.max_steps or 1)
+    opt = optax.adamw(lr, weight_decay=config.weight_decay) if config.weight_decay > 0 else optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(config.clip_norm), opt)
