@@ -6,12 +6,18 @@
 Each variant and seed trains in WORKDIR/<variant>-seed<k> (resumable; finished runs are
 reused). Writes WORKDIR/ablation.md and ablation.json: RMSE per horizon for every variant,
 mean ± std over seeds, and the improvement over cs_lstm and cv in percent.
+
+Across machines (a job array): each job runs its part, then one job merges:
+
+    python -m experiments.ablation --workdir runs/ablation --seeds 0 1 2 --shard 0/2   # job 0
+    python -m experiments.ablation --workdir runs/ablation --seeds 0 1 2 --shard 1/2   # job 1
+    python -m experiments.ablation --workdir runs/ablation --seeds 0 1 2 --merge
 """
 
 import argparse
 import sys
 
-from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, run_ablation
+from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, merge_ablation, run_ablation
 from gisnet_jax.cli import run_cli
 from gisnet_jax.training.config import add_flags, config_from_args
 
@@ -24,10 +30,28 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
     add_flags(p, groups=("data", "train"), exclude=("seed",))
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
+    part = p.add_mutually_exclusive_group()
+    part.add_argument("--shard", type=_shard, metavar="I/N", help="train only every N-th (variant, seed) pair from "
+                                                                  "the I-th (0-based), for job arrays")
+    part.add_argument("--merge", action="store_true", help="summarise the finished runs of every part; trains nothing")
     a = p.parse_args(argv)
     # every variant and seed trains with these options; the variant's own switches go on top
-    run_ablation(config_from_args(a), a.workdir, a.models, a.seeds, progress=not a.no_progress)
+    base = config_from_args(a)
+    if a.merge:
+        merge_ablation(base, a.workdir, a.models, a.seeds)
+    elif run_ablation(base, a.workdir, a.models, a.seeds, progress=not a.no_progress, shard=a.shard) is None:
+        return
     print(open(f"{a.workdir}/ablation.md").read())
+
+
+def _shard(s: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in s.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/N such as 0/2, got {s!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise argparse.ArgumentTypeError(f"expected I/N with 0 <= I < N, got {s!r}")
+    return i, n
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from gisnet_jax.io import write_atomic_text, write_json
 from gisnet_jax.evaluate import PUBLISHED
 from gisnet_jax.training import TrainConfig, train_and_evaluate
 
-__all__ = ["VARIANTS", "run_ablation", "ablation_markdown"]
+__all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
 
 # The paper's training as first implemented: plain Adam at a constant rate, the raw
 # parameters evaluated, positions as summed displacements (no constant-velocity residual).
@@ -44,30 +45,61 @@ DEFAULT_VARIANTS = ("cv", "v_lstm", "s_lstm", "cs_lstm", "nls_lstm", "gisnet", "
 
 
 def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), log=print,
-                 progress: bool = True) -> dict:
-    """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable)."""
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise GisnetError(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+                 progress: bool = True, shard: tuple[int, int] | None = None) -> dict | None:
+    """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable), then
+    writes ablation.json and ablation.md.
+
+    `shard` = (i, n): train only every n-th (variant, seed) pair from the i-th, for job
+    arrays; nothing is summarised (`merge_ablation` does that once every part is done)."""
+    pairs = _pairs(variants, seeds)
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    runs = {}
-    for v in variants:
+    if shard is not None:
+        i, n = shard
+        if not (n >= 1 and 0 <= i < n):
+            raise GisnetError(f"--shard {i}/{n}: expected I/N with 0 <= I < N")
+        pairs = pairs[i::n]
+    for v, seed in pairs:
         model, switches = VARIANTS[v]
-        for seed in seeds:
-            cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
-            wd = workdir / f"{v}-seed{seed}"
-            log(f"{v} seed {seed}: {wd}")
-            # a finished run is reused, an interrupted one resumed, a shorter one extended
-            runs.setdefault(v, []).append(train_and_evaluate(cfg, wd, log=log, progress=progress))
+        cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
+        wd = workdir / f"{v}-seed{seed}"
+        log(f"{v} seed {seed}: {wd}")
+        # a finished run is reused, an interrupted one resumed, a shorter one extended
+        train_and_evaluate(cfg, wd, log=log, progress=progress)
+    if shard is not None:
+        log(f"part {shard[0]}/{shard[1]} done ({len(pairs)} runs); when every part is done: the same command with "
+            "--merge instead of --shard")
+        return None
+    return merge_ablation(base, workdir, variants, seeds)
+
+
+def merge_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,)) -> dict:
+    """ablation.json and ablation.md from the finished runs of every (variant, seed) pair."""
+    workdir = Path(workdir)
+    runs, missing = {}, []
+    for v, seed in _pairs(variants, seeds):
+        path = workdir / f"{v}-seed{seed}" / "results.json"
+        if not path.exists():
+            missing.append(path.parent.name)
+            continue
+        runs.setdefault(v, []).append(json.loads(path.read_text()))
+    if missing:
+        raise GisnetError(f"{workdir}: no finished run for {', '.join(missing)}; run the parts that train them first")
     summary = _summarise(runs)
-    data = next(iter(runs.values()))[0]["data"]
-    out = {"variants": summary, "seeds": list(seeds), "data": data,
+    first = next(iter(runs.values()))[0]
+    out = {"variants": summary, "seeds": list(seeds), "data": first["data"],
            "budget": {"max_steps": base.max_steps, "epochs": base.epochs, "batch_size": base.batch_size},
-           "options": next(iter(runs.values()))[0]["options"]}
+           "options": first["options"]}
     write_json(workdir / "ablation.json", out)
     write_atomic_text(workdir / "ablation.md", ablation_markdown(out))
     return out
+
+
+def _pairs(variants, seeds) -> list[tuple[str, int]]:
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise GisnetError(f"unknown variants {unknown}; valid: {', '.join(VARIANTS)}")
+    return [(v, s) for v in variants for s in seeds]
 
 
 def _improvement(ours, ref):

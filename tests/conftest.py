@@ -8,6 +8,12 @@ import pytest
 # (tests/test_models.py checks that full unrolling gives the same outputs).
 os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
 
+import jax  # noqa: E402
+
+# Two CPU devices for the data-parallel tests (tests/test_sharding.py); single-device code
+# runs on the first, as it would alone.
+jax.config.update("jax_num_cpu_devices", 2)
+
 SHARED_NGSIM = Path(__file__).resolve().parents[1].parent / "shared" / "ngsim" / "us101_subset.csv.gz"
 
 

@@ -288,6 +288,24 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     md = (tmp_path / "ablation.md").read_text()
     assert "| gisnet-no_info |" in md and "±" in md and json.loads((tmp_path / "ablation.json").read_text())
 
+    # the same sweep in two parts (as two jobs of an array would run it), then merged
+    from gisnet_jax.ablation import merge_ablation
+    from gisnet_jax.errors import GisnetError
+
+    parts = tmp_path / "parts"
+    sweep = dict(variants=["cv", "gisnet-no_info"], seeds=(0, 1))
+    assert run_ablation(base, parts, **sweep, log=lambda *a: None, progress=False, shard=(0, 2)) is None
+    with pytest.raises(GisnetError, match="no finished run for cv-seed1, gisnet-no_info-seed1"):
+        merge_ablation(base, parts, **sweep)
+    run_ablation(base, parts, **sweep, log=lambda *a: None, progress=False, shard=(1, 2))
+    merge_ablation(base, parts, **sweep)
+    assert json.loads((parts / "ablation.json").read_text()) == json.loads((tmp_path / "ablation.json").read_text())
+    from experiments.ablation import _shard
+
+    assert _shard("1/2") == (1, 2)
+    with pytest.raises(Exception, match="0 <= I < N"):
+        _shard("2/2")
+
 
 def _start_cli(args, cwd=None):
     return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *args], stdout=subprocess.PIPE,

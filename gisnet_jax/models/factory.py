@@ -38,15 +38,18 @@ def is_trainable(config: ModelConfig) -> bool:
     return config.name != "cv"
 
 
-def create_model(config: ModelConfig | str):
-    """A flax module for `config` (or a model name): `init(rngs, batch)`, `apply(vars, batch, train)`."""
+def create_model(config: ModelConfig | str, axis_name: str | None = None):
+    """A flax module for `config` (or a model name): `init(rngs, batch)`, `apply(vars, batch, train)`.
+
+    `axis_name`: the mesh axis a sharded train step splits the batch over (see
+    `gisnet_jax.training.step.make_sharded_train_step`)."""
     if isinstance(config, str):
         config = model_config(config)
     if config.name == "cv":
         return ConstantVelocityKF()
     if config.name not in _BASE:
         raise ValueError(f"unknown model {config.name!r}; valid models: {', '.join(MODEL_NAMES)}")
-    return TrajectoryModel(config)
+    return TrajectoryModel(config, axis_name)
 
 
 # Fields added after the first workdirs were written, with the value that a run without

@@ -21,6 +21,7 @@ from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
 from gisnet_jax.models.graph import GCN
+from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention, social_grid
 
 Array = jax.Array
@@ -92,6 +93,9 @@ class TrajectoryModel(nn.Module):
     """(variables, batch) -> predicted future [B, 25, 2] in feet."""
 
     config: ModelConfig
+    # the mesh axis the batch is split over (under shard_map), or None on one device: batch
+    # norm and dropout then see the global batch
+    axis_name: str | None = None
 
     @nn.compact
     def __call__(self, batch, train: bool = False) -> Array:
@@ -127,14 +131,14 @@ class TrajectoryModel(nn.Module):
             # running statistics of eval mode drift far from the batch statistics of training
             x = nn.Dense(cfg.fuse_dim, name="fuse")(x)
         if cfg.fuse_norm == "batch":
-            x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3, name="bn")(
-                x, mask=batch.sample_mask[:, None])
+            x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=self.axis_name, name="bn")(
+                x, batch.sample_mask)
         elif cfg.fuse_norm == "layer":
             x = nn.LayerNorm(epsilon=1e-3, name="ln")(x)
         if cfg.fuse_dim:
             x = leaky_relu(x)
         if cfg.dropout > 0:
-            x = nn.Dropout(cfg.dropout, deterministic=not train)(x)
+            x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
         out = Decoder(cfg.dec_dim, 25, cfg.decoder, name="decoder")(x)
         if cfg.output == "position":
             return out * scale

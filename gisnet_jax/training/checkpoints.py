@@ -34,7 +34,8 @@ def _manager(directory: Path, keep: int | None = None) -> ocp.CheckpointManager:
 
 def _restore(mgr: ocp.CheckpointManager, step: int, like: TrainState) -> tuple[TrainState, dict]:
     """The state (shapes, dtypes and shardings of `like`) and meta saved at `step`."""
-    abstract = jax.eval_shape(lambda: like)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
+                            like)
     restore = lambda target: mgr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
     try:

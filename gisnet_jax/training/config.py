@@ -65,6 +65,9 @@ class TrainConfig:
     patience: int = 6  # evaluations without improvement before early stopping
     bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
     keep_checkpoints: int = 3
+    # a global batch is this many sub-batches, each with its own neighbour budget; a run on D
+    # devices needs D to divide it or be a multiple of it (see training/sharding.py)
+    batch_shards: int = 1
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -84,8 +87,13 @@ class TrainConfig:
         """<model>-<8 hex digits of the options but the budget>: the default workdir name, the
         same for the same options, so that running the same command again resumes or reuses
         the run, and the same command with a larger --max-steps or --epochs extends it."""
-        opts = {k: v for k, v in self.to_dict().items() if k not in ("max_steps", "epochs")}
+        opts = {k: v for k, v in self.to_dict().items()
+                if k not in ("max_steps", "epochs") and not (k in _NEUTRAL and v == _NEUTRAL[k])}
         return f"{self.model}-{hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:8]}"
+
+
+# options added later that leave a run's name as it was at their default
+_NEUTRAL = {"batch_shards": 1}
 
 
 def build_model(config: TrainConfig):
@@ -170,6 +178,8 @@ TRAIN_FLAGS = (
     ("--eval-every", "eval_every", dict(type=int, help="steps between validation and checkpoints")),
     ("--patience", "patience", dict(type=int, help="early stopping after this many evaluations without "
                                                   "improvement")),
+    ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
+                                                          "budget: one per device (default: --devices)")),
 )
 
 FLAG_GROUPS = {"data": DATA_FLAGS, "ablation": ABLATION_FLAGS, "train": TRAIN_FLAGS}
@@ -187,7 +197,7 @@ def add_flags(p: argparse.ArgumentParser, groups=("data", "ablation", "train"), 
                 continue
             kw = dict(kw)
             default = getattr(d, field)
-            if group != "ablation" and kw.get("action") is None and default is not None:
+            if group != "ablation" and kw.get("action") is None and default is not None and "(default" not in kw["help"]:
                 kw["help"] += f" (default {default:g})" if isinstance(default, float) else f" (default {default})"
             # unset flags keep the base config's value
             kw["default"] = None if group == "ablation" else argparse.SUPPRESS

@@ -23,17 +23,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch, plan_batches
+from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch
 from gisnet_jax.data.protocol import Prepared
 from gisnet_jax.errors import GisnetError, TrainingDivergedError
 from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, rmse_table_md
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
-from gisnet_jax.models.factory import is_trainable
+from gisnet_jax.models.factory import create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
 from gisnet_jax.training.config import TrainConfig, build_model
 from gisnet_jax.training.data import batch_spec, load_data
+from gisnet_jax.training.sharding import (AXIS, GlobalBatches, concat_batches, device_spec, local_copy, make_mesh,
+                                          plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
-                                      make_train_step)
+                                      make_sharded_train_step, make_train_step)
 from gisnet_jax.training.workdir import (check_workdir_config, record_extension, result_record, truncate_metrics,
                                          write_run_config)
 
@@ -58,13 +60,17 @@ class Run:
     store: CheckpointStore
     metrics_path: Path
     log: Callable
+    mesh: Any = None  # a device mesh when the batch is split across devices
+    primary: bool = True  # this process writes the run's files (process 0)
 
 
 def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True,
-                       on_step=None) -> dict:
+                       on_step=None, devices: int | None = None) -> dict:
     """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict.
 
-    `on_step(step, metrics)`, if given, is called after every training step.
+    `on_step(step, metrics)`, if given, is called after every training step. `devices`: split
+    each batch across this many devices (default: every device of every process when several
+    processes run, else one); see `gisnet_jax.training.sharding`.
     """
     t_start = time.perf_counter()
     workdir = Path(workdir)
@@ -75,43 +81,86 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
         return json.loads((workdir / "results.json").read_text())
     log({"new": "workdir:", "resume": "resuming the run in", "extend": "extending the run in"}[mode] + f" {workdir}")
     mcfg, model = build_model(config)
-    prep, _, data_desc = load_data(config, log=log)
-    spec, eval_spec = batch_spec(prep, config.batch_size), batch_spec(prep, config.eval_batch_size)
+    prep, data_desc = _load_data_once(config, log)
+    spec, eval_spec = sub_spec(prep, config.batch_size, config.batch_shards), batch_spec(prep, config.eval_batch_size)
+    mesh = _mesh(config, spec, devices)
+    primary = jax.process_index() == 0
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     if len(train_idx) == 0 or len(test_idx) == 0:
         raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
-    if mode == "new":  # the workdir is made only once the data are known to be usable
+    if mode == "new" and primary:  # the workdir is made only once the data are known to be usable
         write_run_config(workdir, config, mcfg, data_desc, spec)
-    if mode == "extend":
+    if mode == "extend" and primary:
         record_extension(workdir, config)
-    total = total_steps(config, len(plan_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
-                                                 spec)))
+    _barrier("workdir")
+    total = total_steps(config, len(plan_global_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
+                                                        spec, config.batch_shards)))
     tx = make_optimizer(config, total)
     example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
     state = init_state(model, tx, example, config.seed, config.ema)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+    shape = (f"batch {spec.batch_size}, neighbour budget {spec.nbr_budget}" if config.batch_shards == 1 else
+             f"batch {config.batch_size} = {config.batch_shards} x ({spec.batch_size} scenes, {spec.nbr_budget} "
+             "neighbour slots)")
     log(f"model {config.model} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
-        f"{len(test_idx):,} test samples; batch {spec.batch_size}, neighbour budget {spec.nbr_budget}")
+        f"{len(test_idx):,} test samples; {shape}" + (f"; on {mesh.size} devices" if mesh is not None else ""))
     val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.eval_batch_size])
     with CheckpointStore(workdir, config.keep_checkpoints) as store:
         run = Run(config, model, tx, prep, spec, eval_spec, train_idx, val_sub, total, store,
-                  workdir / "metrics.jsonl", log)
+                  workdir / "metrics.jsonl", log, mesh, primary)
         meta = {"best_step": None}
         if is_trainable(mcfg):
-            state, meta = _resume(run, state, mode)
+            state, meta = _resume(run, replicate(state, mesh), mode)
             state, meta = train_loop(run, state, meta, progress, on_step)
             if meta["best_step"] is not None:
                 state = store.restore_best(state, meta["best_step"])
-    res = evaluate_split(make_eval_step(model), eval_variables(state), prep, test_idx, eval_spec, collect=True,
-                         progress=progress, desc="test")
+    res = evaluate_split(make_eval_step(model), local_copy(eval_variables(state)), prep, test_idx, eval_spec,
+                         collect=True, progress=progress and primary, desc="test")
+    results = result_record(config, config, "test", res, data_desc)
+    results.update(train_steps=int(local_copy(state.step)), best_step=meta["best_step"],
+                   seconds=round(time.perf_counter() - t_start, 1))
+    if primary:
+        _write_results(workdir, res, results, data_desc)
+    _barrier("results")
+    return results
+
+
+def _write_results(workdir: Path, res: dict, results: dict, data_desc: str) -> None:
     np.savez(workdir / "predictions_test.npz", pred=res["pred"], fut=res["fut"], mask=res["mask"],
              sample_index=res["sample_index"])
-    results = result_record(config, config, "test", res, data_desc)
-    results.update(train_steps=int(state.step), best_step=meta["best_step"],
-                   seconds=round(time.perf_counter() - t_start, 1))
     write_json(workdir / "results.json", results)
     write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, results["options"]))
-    return results
+
+
+def _mesh(config: TrainConfig, sub: BatchSpec, devices: int | None):
+    """The device mesh of the run (None: one device, no sharding)."""
+    n = devices or (jax.device_count() if jax.process_count() > 1 else 1)
+    if n == 1:
+        return None
+    if n != jax.device_count():
+        raise GisnetError(f"--devices {n}: this run sees {jax.device_count()} devices ({jax.local_device_count()} "
+                          f"in each of {jax.process_count()} processes)")
+    device_spec(sub, config.batch_shards, n)  # checks that the shards can be shared out
+    return make_mesh()
+
+
+def _load_data_once(config: TrainConfig, log):
+    """The run's prepared data; with several processes, process 0 prepares the cache while the
+    others wait for it, then they read it."""
+    first = jax.process_index() == 0
+    if not first:
+        _barrier("data prepared")
+    prep, _, data_desc = load_data(config, log=log)
+    if first:
+        _barrier("data prepared")
+    return prep, data_desc
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
@@ -128,19 +177,24 @@ def _resume(run: Run, state, mode: str):
         return state, fresh
     if mode == "extend":  # the early stop of the shorter run does not bind the longer one
         meta.update(stopped=False, bad_evals=0)
-    run.log(f"resuming from step {int(state.step)} (epoch {meta['epoch']}, batch {meta['batch']})")
-    truncate_metrics(run.metrics_path, int(state.step))
+    step = int(local_copy(state.step))
+    run.log(f"resuming from step {step} (epoch {meta['epoch']}, batch {meta['batch']})")
+    if run.primary:
+        truncate_metrics(run.metrics_path, step)
     return state, meta
 
 
 def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None):
     """Trains from `state` (at its step, at the loop position `meta`) to `run.total` steps or
     the early stop; returns the final (state, meta)."""
-    step = int(state.step)
+    step = int(local_copy(state.step))
     if meta.get("stopped") or step >= run.total:
         return state, meta
     cfg = run.config
-    train_step = make_train_step(run.model, run.tx, cfg.ema)
+    if run.mesh is None:
+        train_step = make_train_step(run.model, run.tx, cfg.ema)
+    else:
+        train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh)
     validator = _Validator(run)
     batches = _Batches(run)
     out = _Progress(run, step, progress)
@@ -164,7 +218,8 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
                 rec.update(val_rmse_m=[round(float(x), 4) for x in val], val_mean_rmse_m=round(float(np.mean(val)), 4))
                 run.store.save(step, state, meta, best=improved)
                 out.evaluation(step, rec, improved)
-            append_jsonl(run.metrics_path, rec)
+            if run.primary:
+                append_jsonl(run.metrics_path, rec)
             if stop:
                 run.log(f"early stopping at step {step}: no validation improvement in {cfg.patience} evaluations")
                 break
@@ -179,19 +234,25 @@ class _Batches:
 
     def __init__(self, run: Run):
         self.run, self.epoch, self.plan = run, None, None
+        self.to_devices = GlobalBatches(run.prep, run.spec, run.mesh) if run.mesh is not None else None
 
     def next(self, meta: dict):
         r = self.run
         while True:
             if self.epoch != meta["epoch"]:
                 order = epoch_order(r.train_idx, r.config.seed, meta["epoch"], True)
-                self.epoch, self.plan = meta["epoch"], plan_batches(r.prep.nbr_counts(), order, r.spec)
+                self.epoch = meta["epoch"]
+                self.plan = plan_global_batches(r.prep.nbr_counts(), order, r.spec, r.config.batch_shards)
             if meta["batch"] < len(self.plan):
                 break
             meta["epoch"], meta["batch"] = meta["epoch"] + 1, 0
-        batch = make_batch(r.prep, self.plan[meta["batch"]], r.spec)
+        subs = self.plan[meta["batch"]]
         meta["batch"] += 1
-        return batch
+        if self.to_devices is not None:
+            return self.to_devices(subs)
+        if len(subs) == 1:
+            return make_batch(r.prep, subs[0], r.spec)
+        return concat_batches([make_batch(r.prep, s, r.spec) for s in subs])
 
 
 class _Validator:
@@ -204,8 +265,10 @@ class _Validator:
         self.bn_batches = list(iterate_batches(run.prep, bn_idx, run.eval_spec, shuffle=False)) if cfg.bn_batches else []
 
     def __call__(self, state, step: int):
-        state = state.replace(batch_stats=self.recompute_bn(eval_variables(state), self.bn_batches))
-        variables = eval_variables(state)
+        # evaluation runs on one local device of each process, from a copy of the replicated state
+        stats = self.recompute_bn(local_copy(eval_variables(state)), self.bn_batches)
+        state = state.replace(batch_stats=replicate(stats, self.run.mesh))
+        variables = local_copy(eval_variables(state))
         if not all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(variables["params"])):
             raise TrainingDivergedError(f"the parameters became NaN or Inf at step {step}; the last good checkpoint "
                                         f"in {self.run.store.latest.directory} is intact. Try a lower --lr")
@@ -215,7 +278,7 @@ class _Validator:
 
 def _summarise(run: Run, window: list, step: int, meta: dict, out: "_Progress") -> dict:
     """The metrics.jsonl record of the steps since the last one; stops on a NaN or Inf loss."""
-    losses = np.asarray(jax.device_get(window))
+    losses = np.asarray([np.asarray(local_copy(x)) for x in window])
     if not np.all(np.isfinite(losses)):
         raise TrainingDivergedError(f"the loss became {losses[~np.isfinite(losses)][0]} at or before step {step}; the "
                                     f"last good checkpoint in {run.store.latest.directory} is intact. Try a lower --lr")
@@ -247,7 +310,7 @@ class _Progress:
 
     def __init__(self, run: Run, step: int, progress: bool):
         self.run, self.bar = run, None
-        if progress and sys.stderr.isatty():
+        if progress and sys.stderr.isatty() and run.primary:
             from tqdm.auto import tqdm
 
             # fits 80 columns: "gisnet  45%|███  | 675/1500 [01:10<01:25] ep 4, train 1.95 m, 9.6 st/s"

@@ -18,7 +18,7 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.evaluate import FT_TO_M
 from gisnet_jax.training.config import TrainConfig
 
-__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_bn_recompute",
+__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step", "make_bn_recompute",
            "learning_rate", "make_optimizer"]
 
 
@@ -67,27 +67,68 @@ def make_train_step(model, tx, ema: float = 0.0):
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-
-        def loss_fn(params):
-            variables = {"params": params, "batch_stats": state.batch_stats}
-            pred, updates = model.apply(variables, batch, train=True, rngs={"dropout": rng},
-                                        mutable=["batch_stats"])
-            return masked_mse(pred, batch), updates.get("batch_stats", state.batch_stats)
-
-        (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        if ema > 0:
-            t = state.step.astype(jnp.float32)
-            d = jnp.minimum(ema, (1.0 + t) / (10.0 + t))
-            ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
-        else:
-            ema_params = state.ema_params
-        metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
-        return state.replace(step=state.step + 1, params=params, ema_params=ema_params, batch_stats=batch_stats,
-                             opt_state=opt_state), metrics
+        (sse, (count, batch_stats)), grads = _sse_and_grads(model, state.params, state.batch_stats, rng, batch)
+        return _apply_gradients(state, tx, ema, sse / count, jax.tree.map(lambda g: g / count, grads), batch_stats)
 
     return jax.jit(train_step, donate_argnums=0)
+
+
+def make_sharded_train_step(model, tx, ema: float, mesh):
+    """The same step with the batch split across the devices of `mesh` (leading axis of every
+    batch leaf: one device part each). `model` must be built with the mesh's axis name, so
+    that batch norm and dropout see the global batch. The squared-error sums, valid-step
+    counts and gradients are summed across devices before the mean: the step is that of the
+    global batch, to float tolerance."""
+    from jax.sharding import PartitionSpec as P
+
+    from gisnet_jax.training.sharding import AXIS
+
+    def local(params, batch_stats, rng, batch):
+        batch = jax.tree.map(lambda x: x[0], batch)
+        (sse, (count, new_stats)), grads = _sse_and_grads(model, params, batch_stats, rng, batch)
+        count = jax.lax.psum(count, AXIS)
+        grads = jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / count, grads)
+        return jax.lax.psum(sse, AXIS) / count, grads, new_stats
+
+    # check_vma=False: gradients of the replicated parameters are not summed implicitly; the
+    # explicit psum above is the only reduction (see docs: a doubled gradient otherwise)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(), P(AXIS)), out_specs=(P(), P(), P()),
+                            check_vma=False)
+
+    def train_step(state: TrainState, batch):
+        rng = jax.random.fold_in(state.rng, state.step)
+        loss, grads, batch_stats = sharded(state.params, state.batch_stats, rng, batch)
+        return _apply_gradients(state, tx, ema, loss, grads, batch_stats)
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def _sse_and_grads(model, params, batch_stats, rng, batch):
+    """Summed squared error (ft^2) over valid future steps, their count, the new batch-norm
+    statistics, and the gradient of the sum."""
+
+    def sse_fn(p):
+        pred, updates = model.apply({"params": p, "batch_stats": batch_stats}, batch, train=True,
+                                    rngs={"dropout": rng}, mutable=["batch_stats"])
+        mask = batch.fut_mask & batch.sample_mask[:, None]
+        sse = jnp.sum(jnp.where(mask, jnp.sum((pred - batch.fut) ** 2, -1), 0.0))
+        return sse, (jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype), updates.get("batch_stats", batch_stats))
+
+    return jax.value_and_grad(sse_fn, has_aux=True)(params)
+
+
+def _apply_gradients(state: TrainState, tx, ema: float, loss, grads, batch_stats):
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    if ema > 0:
+        t = state.step.astype(jnp.float32)
+        d = jnp.minimum(ema, (1.0 + t) / (10.0 + t))
+        ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
+    else:
+        ema_params = state.ema_params
+    metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
+    return state.replace(step=state.step + 1, params=params, ema_params=ema_params, batch_stats=batch_stats,
+                         opt_state=opt_state), metrics
 
 
 def make_bn_recompute(model):

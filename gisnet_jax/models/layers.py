@@ -1,0 +1,75 @@
+"""Batch norm and dropout that give the same numbers whether a batch runs on one device or is
+split across several (`axis_name` set, under `shard_map`).
+
+* `MaskedBatchNorm`: statistics over the real samples of the whole (global) batch: the
+  masked sums and counts are summed across devices before dividing. Variables and defaults
+  are those of `flax.linen.BatchNorm` (batch_stats mean/var, params scale/bias), so
+  checkpoints are interchangeable with it.
+* `SlotDropout`: the mask is drawn for the global batch and each device takes its own rows,
+  so a scene slot gets the same mask on any number of devices.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+Array = jax.Array
+
+__all__ = ["MaskedBatchNorm", "SlotDropout"]
+
+
+def _psum(x, axis_name):
+    return x if axis_name is None else jax.lax.psum(x, axis_name)
+
+
+class MaskedBatchNorm(nn.Module):
+    """Batch norm over axis 0 of x [B, F], counting only rows where mask [B] (or [B, 1]) is True."""
+
+    use_running_average: bool
+    momentum: float = 0.9
+    epsilon: float = 1e-3
+    axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x: Array, mask: Array) -> Array:
+        f = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros(f, jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones(f, jnp.float32))
+        scale = self.param("scale", nn.initializers.ones, (f,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (f,), jnp.float32)
+        if self.use_running_average:
+            mean, var = ra_mean.value, ra_var.value
+        else:
+            m = jnp.broadcast_to(mask.reshape(-1, 1), x.shape[:1] + (1,)).astype(x.dtype)
+            n = jnp.maximum(_psum(jnp.sum(m), self.axis_name), 1.0)
+            mean = _psum(jnp.sum(x * m, 0), self.axis_name) / n
+            mean2 = _psum(jnp.sum(x * x * m, 0), self.axis_name) / n
+            var = jnp.maximum(0.0, mean2 - mean * mean)
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+        return (x - mean) * (jax.lax.rsqrt(var + self.epsilon) * scale) + bias
+
+
+class SlotDropout(nn.Module):
+    """Inverted dropout of x [B, F]; the same random stream as `flax.linen.Dropout` on one device."""
+
+    rate: float
+    deterministic: bool
+    axis_name: str | None = None
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        if self.deterministic or self.rate == 0.0:
+            return x
+        keep = 1.0 - self.rate
+        rng = self.make_rng("dropout")
+        if self.axis_name is None:
+            mask = jax.random.bernoulli(rng, keep, x.shape)
+        else:
+            n, i = jax.lax.axis_size(self.axis_name), jax.lax.axis_index(self.axis_name)
+            full = jax.random.bernoulli(rng, keep, (n * x.shape[0],) + x.shape[1:])
+            mask = jax.lax.dynamic_slice_in_dim(full, i * x.shape[0], x.shape[0], 0)
+        return jnp.where(mask, x / keep, jnp.zeros_like(x))

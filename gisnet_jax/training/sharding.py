@@ -1,0 +1,169 @@
+"""Data parallelism over devices and processes: the mesh, per-device packing, start-up.
+
+A global batch is `batch_shards` sub-batches, each planned like a single-device batch of
+batch_size / batch_shards scenes with its own neighbour budget (so segment sums and the grid
+scatter stay on one device). On D devices each device gets batch_shards / D whole
+sub-batches (D <= batch_shards) or a 1 / (D / batch_shards) slice of one (D > batch_shards);
+either way the global batch, and so every number of the step, is the same on any device
+count that divides or is divided by batch_shards. A run can therefore resume on another
+device count and continue as it would have.
+
+Processes: each builds only the device parts of its own devices
+(`jax.make_array_from_process_local_data`); parameters and optimiser state are replicated.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from gisnet_jax.data.batching import Batch, BatchSpec, make_batch, nbr_budget, plan_batches
+from gisnet_jax.errors import GisnetError
+
+__all__ = ["AXIS", "configure_local_devices", "start_distributed", "make_mesh", "sub_spec", "plan_global_batches",
+           "device_spec", "device_parts", "concat_batches", "split_batch", "replicate", "local_copy", "GlobalBatches"]
+
+AXIS = "data"
+
+
+def configure_local_devices(n: int) -> None:
+    """Makes `n` CPU devices in this process (call before anything touches a JAX backend)."""
+    if n > 1:
+        jax.config.update("jax_num_cpu_devices", n)
+
+
+def start_distributed(coordinator: str | None, num_processes: int | None, process_id: int | None,
+                      timeout_s: int = 120) -> bool:
+    """Joins a multi-process run: explicit (coordinator, num_processes, process_id), or
+    detected under SLURM (more than one task) with no arguments. Returns True when joined.
+
+    The timeouts bound how long a process waits for a missing or dead peer."""
+    explicit = coordinator is not None
+    slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
+    if not (explicit or slurm):
+        return False
+    kw = dict(initialization_timeout=timeout_s, heartbeat_timeout_seconds=max(10, timeout_s // 4),
+              shutdown_timeout_seconds=30)
+    if explicit:
+        if num_processes is None or process_id is None:
+            raise GisnetError("--coordinator needs --num-processes and --process-id")
+        jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id, **kw)
+    else:
+        jax.distributed.initialize(**kw)
+    return True
+
+
+def make_mesh() -> Mesh:
+    """A one-axis mesh over every device of every process."""
+    return Mesh(np.array(jax.devices()), (AXIS,))
+
+
+def sub_spec(prep, batch_size: int, shards: int) -> BatchSpec:
+    """The spec of one sub-batch: batch_size / shards scenes and their own neighbour budget."""
+    if batch_size % shards:
+        raise GisnetError(f"--batch-size {batch_size} is not a multiple of --batch-shards {shards}")
+    return BatchSpec(batch_size // shards, nbr_budget(prep.nbr_counts(), batch_size // shards))
+
+
+def plan_global_batches(counts: np.ndarray, order: np.ndarray, sub: BatchSpec, shards: int) -> list[list]:
+    """The global batches of one epoch: lists of `shards` sub-batch index arrays (the last
+    global batch is filled up with empty sub-batches)."""
+    subs = plan_batches(counts, order, sub)
+    subs += [np.zeros(0, np.int64)] * (-len(subs) % shards)
+    return [subs[i:i + shards] for i in range(0, len(subs), shards)]
+
+
+def device_spec(sub: BatchSpec, shards: int, devices: int) -> BatchSpec:
+    """The batch shape on each device."""
+    if shards % devices == 0:
+        k = shards // devices
+        return BatchSpec(sub.batch_size * k, sub.nbr_budget * k)
+    if devices % shards == 0 and sub.batch_size % (devices // shards) == 0:
+        return BatchSpec(sub.batch_size // (devices // shards), sub.nbr_budget)
+    raise GisnetError(f"{devices} devices cannot share batches of {shards} shards of {sub.batch_size} scenes: the "
+                      "device count must divide the shard count or be a multiple of it that divides the shard size")
+
+
+def concat_batches(parts: list[Batch]) -> Batch:
+    """One batch of the padded parts in order (scene slots and neighbour slots concatenated)."""
+    sizes = [len(p.sample_mask) for p in parts]
+    total = sum(sizes)
+    offsets = np.cumsum([0] + sizes[:-1])
+    scene = [np.where(p.nbr_mask, p.nbr_scene + o, total) for p, o in zip(parts, offsets)]
+    cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
+    return Batch(cat("hist"), cat("fut"), cat("fut_mask"), cat("sample_mask"), cat("nbr_hist"), cat("nbr_cell"),
+                 np.concatenate(scene).astype(np.int32), cat("nbr_mask"), cat("sample_index"))
+
+
+def split_batch(b: Batch, k: int) -> list[Batch]:
+    """`b`'s scene slots in k equal slices, each with its scenes' neighbours (same budget)."""
+    bsz, n = len(b.sample_mask) // k, len(b.nbr_mask)
+    out = []
+    for j in range(k):
+        lo, hi = j * bsz, (j + 1) * bsz
+        sel = b.nbr_mask & (b.nbr_scene >= lo) & (b.nbr_scene < hi)
+        m = int(sel.sum())
+        pad = lambda x, fill: np.concatenate([x[sel], np.full((n - m,) + x.shape[1:], fill, x.dtype)])
+        out.append(Batch(b.hist[lo:hi], b.fut[lo:hi], b.fut_mask[lo:hi], b.sample_mask[lo:hi],
+                         pad(b.nbr_hist, 0.0), pad(b.nbr_cell, 0),
+                         np.concatenate([b.nbr_scene[sel] - lo, np.full(n - m, bsz, np.int32)]).astype(np.int32),
+                         pad(b.nbr_mask, False), b.sample_index[lo:hi]))
+    return out
+
+
+def device_parts(prep, subs: list, sub: BatchSpec, devices: int, which=None) -> list[Batch]:
+    """The per-device batches of one global batch (sub-batch index arrays `subs`); `which`:
+    only the parts of these device positions (a process builds its own)."""
+    shards = len(subs)
+    which = range(devices) if which is None else which
+    if shards % devices == 0:
+        k = shards // devices
+        return [concat_batches([make_batch(prep, subs[d * k + i], sub) for i in range(k)]) for d in which]
+    k = devices // shards
+    made = {}
+    out = []
+    for d in which:
+        s = d // k
+        if s not in made:
+            made[s] = split_batch(make_batch(prep, subs[s], sub), k)
+        out.append(made[s][d % k])
+    return out
+
+
+def replicate(tree, mesh: Mesh | None):
+    """`tree` placed on every device of `mesh` (unchanged without a mesh). Every process must
+    pass the same values."""
+    if mesh is None:
+        return tree
+    sharding = NamedSharding(mesh, P())
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
+
+
+def local_copy(tree):
+    """Fully replicated arrays as single-device arrays on this process's first device (for
+    evaluation and host-side reads, which then need no other process)."""
+    def one(x):
+        if isinstance(x, jax.Array) and len(x.sharding.device_set) > 1:
+            return x.addressable_data(0)
+        return x
+
+    return jax.tree.map(one, tree)
+
+
+class GlobalBatches:
+    """Turns global batches (lists of sub-batch indices) into sharded device arrays [D, ...]."""
+
+    def __init__(self, prep, sub: BatchSpec, mesh: Mesh):
+        self.prep, self.sub, self.mesh = prep, sub, mesh
+        self.sharding = NamedSharding(mesh, P(AXIS))
+        devices = list(mesh.devices.flat)
+        self.n = len(devices)
+        self.local = [i for i, d in enumerate(devices) if d.process_index == jax.process_index()]
+
+    def __call__(self, subs: list) -> Batch:
+        parts = device_parts(self.prep, subs, self.sub, self.n, self.local)
+        local = Batch(*(np.stack(x) for x in zip(*parts)))
+        return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.sharding, x), local)

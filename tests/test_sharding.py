@@ -1,0 +1,144 @@
+"""Data parallelism: a batch split across devices (or processes) gives the single-device numbers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from gisnet_jax.data.batching import epoch_order, make_batch
+from gisnet_jax.models import create_model, model_config
+from gisnet_jax.training import TrainConfig, init_state, make_train_step
+from gisnet_jax.training.sharding import (AXIS, GlobalBatches, concat_batches, make_mesh, plan_global_batches,
+                                          replicate, sub_spec)
+from gisnet_jax.training.step import make_sharded_train_step
+
+needs_two = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 CPU devices (tests/conftest.py makes them)")
+
+
+def _close(a, b, rtol=1e-5):
+    """Leaves of two trees equal to `rtol` relative to each leaf's scale (at least 1e-3: the
+    fuse layer's bias, zero in exact arithmetic under batch norm, holds only float noise)."""
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        scale = max(np.max(np.abs(y)), 1e-3)
+        assert np.max(np.abs(x - y)) <= rtol * scale, (jax.tree_util.keystr(path), np.max(np.abs(x - y)) / scale)
+
+
+@needs_two
+@pytest.mark.parametrize("shards", [2, 1])
+def test_sharded_step_equals_the_single_device_step(prepared, shards):
+    """20 steps on 2 devices (2 sub-batches: one each; 1 sub-batch: half of it each) against
+    one device on the same global batches; clipping is active and SGD is scale-sensitive, so
+    a wrongly scaled gradient would show, and dropout is on (each scene slot draws the same
+    mask either way)."""
+    prep = prepared[0]
+    cfg = TrainConfig(batch_size=32, clip_norm=0.5, batch_shards=shards)
+    sub = sub_spec(prep, cfg.batch_size, shards)
+    plan = plan_global_batches(prep.nbr_counts(), epoch_order(prep.split_indices("train"), 0, 0, True), sub, shards)[:20]
+    mcfg = model_config("gisnet")
+    # SGD: Adam turns the float-level noise in gradients that are zero in exact arithmetic
+    # (the fuse layer's bias under batch norm) into full-size steps, so two equal runs drift
+    # apart at 1e-3 within 20 steps whatever the device count
+    model, tx = create_model(mcfg), optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.sgd(0.05))
+    mesh = make_mesh()
+    to_devices = GlobalBatches(prep, sub, mesh)
+    one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
+    state = init_state(model, tx, one(plan[0]), 0, cfg.ema)
+    step1 = make_train_step(model, tx, cfg.ema)
+    step2 = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh)
+    s1, s2 = state, replicate(jax.tree.map(jnp.copy, state), mesh)
+    clipped = 0
+    for subs in plan:
+        s1, m1 = step1(s1, one(subs))
+        s2, m2 = step2(s2, to_devices(subs))
+        clipped += float(m1["grad_norm"]) > cfg.clip_norm
+        for k in ("loss", "grad_norm"):
+            np.testing.assert_allclose(float(m2[k]), float(m1[k]), rtol=1e-5, err_msg=k)
+    assert clipped >= 10  # the check above would see a gradient off by a factor
+    _close(s2.params, s1.params)
+    _close(s2.ema_params, s1.ema_params)
+    _close(s2.batch_stats, s1.batch_stats)
+    _close(s2.opt_state, s1.opt_state)
+
+
+def test_two_processes_equal_one_device(synth_dir, tmp_path):
+    """Two processes on 127.0.0.1 (gloo, one CPU device each) against one device on the same
+    global batches: per-step loss and gradient norm, and the parameters after 20 SGD steps."""
+    import socket
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    worker = Path(__file__).with_name("distributed_worker.py")
+    env = {**__import__("os").environ, "PYTHONPATH": str(worker.parents[1])}
+    procs = [subprocess.Popen(["timeout", "-s", "KILL", "240", sys.executable, str(worker), str(port), str(i),
+                               str(synth_dir), str(tmp_path)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    outs = [p.communicate()[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("distributed_worker", worker)
+    w = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(w)
+    from gisnet_jax.data.cache import prepare
+
+    prep, _ = prepare(synth_dir, tmp_path / "cache_single", log=lambda *a: None)
+    sub, plan = w.global_batches(prep)
+    mcfg = model_config("gisnet")
+    tx, model = w.optimizer(), create_model(mcfg)
+    one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
+    state = init_state(model, tx, make_batch(prep, plan[0][0], sub), 0, 0.995)
+    step = make_train_step(model, tx, 0.995)
+    losses = []
+    for subs in plan:
+        state, m = step(state, one(subs))
+        losses.append([float(m["loss"]), float(m["grad_norm"])])
+    got = np.load(tmp_path / "params.npz")
+    np.testing.assert_allclose(got["losses"], np.array(losses), rtol=1e-5)
+    assert sum(g > w.CLIP for _, g in losses) >= 10
+    flat = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(state.params)}
+    _close([got[k] for k in flat], list(flat.values()))
+
+
+@needs_two
+@pytest.mark.parametrize("first, then", [(2, 1), (1, 2)])
+def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then):
+    """Interrupted after its step-10 checkpoint on `first` devices and resumed on `then`: the
+    continuation gives the uninterrupted run's losses. Adam makes any run chaotic at float level (two equal runs on different device
+    counts part by 1e-3 within about 20 steps), so the losses are compared over the first
+    five steps after the resume, to 1e-4, and the whole curve to 1%."""
+    from gisnet_jax.training import TrainConfig, train_and_evaluate
+
+    cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
+                      eval_batches=1, eval_batch_size=256, patience=100)
+    quiet = dict(log=lambda *a: None, progress=False)
+
+    def record(into):
+        return lambda step, m: into.__setitem__(step, float(m["loss"]))
+
+    straight = {}
+    train_and_evaluate(cfg, tmp_path / "straight", devices=first, on_step=record(straight), **quiet)
+
+    before = {}
+
+    def stop(step, m):
+        before[step] = float(m["loss"])
+        if step == 13:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_and_evaluate(cfg, tmp_path / "b", devices=first, on_step=stop, **quiet)
+    assert before == {s: straight[s] for s in range(1, 14)}  # the same run up to the interruption
+    resumed, logs = {}, []
+    res = train_and_evaluate(cfg, tmp_path / "b", devices=then, on_step=record(resumed), log=logs.append,
+                             progress=False)
+    assert any("resuming from step 10" in str(m) for m in logs) and sorted(resumed) == list(range(11, 21))
+    np.testing.assert_allclose([resumed[s] for s in range(11, 16)], [straight[s] for s in range(11, 16)], rtol=1e-4)
+    np.testing.assert_allclose([resumed[s] for s in range(11, 21)], [straight[s] for s in range(11, 21)], rtol=1e-2)
+    assert res["train_steps"] == 20
