@@ -1,5 +1,8 @@
 """Data parallelism: a batch split across devices (or processes) gives the single-device numbers."""
 
+import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,3 +145,59 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     np.testing.assert_allclose([resumed[s] for s in range(11, 16)], [straight[s] for s in range(11, 16)], rtol=1e-4)
     np.testing.assert_allclose([resumed[s] for s in range(11, 21)], [straight[s] for s in range(11, 21)], rtol=1e-2)
     assert res["train_steps"] == 20
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_path):
+    """Two training processes; one is killed after the first checkpoint. The other leaves
+    within 2 minutes, non-zero, with one line saying what happened; the same two commands
+    then resume from the checkpoint and finish."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    wd = tmp_path / "run"
+    port = _free_port()
+    args = ["--data-dir", str(synth_dir), "--batch-size", "16", "--max-steps", "60", "--eval-every", "10",
+            "--eval-batches", "1", "--patience", "100", "--no-progress", "--workdir", str(wd),
+            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+
+    def start(i, port_args=args):
+        return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *port_args, "--process-id", str(i)],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    procs = [start(0), start(1)]
+    try:
+        deadline = time.time() + 180
+        while not any(p.name.isdigit() for p in (wd / "checkpoints" / "latest").glob("*")) and time.time() < deadline:
+            assert procs[0].poll() is None, procs[0].communicate()
+            time.sleep(0.1)
+        procs[1].kill()
+        t0 = time.time()
+        out, err = procs[0].communicate(timeout=120)
+        assert time.time() - t0 < 120
+    finally:
+        for p in procs:
+            p.kill()
+    assert procs[0].returncode != 0
+    assert "lost the other processes" in err and "start every process again" in err, err[-2000:]
+    assert "Traceback" not in err
+    args[args.index(f"127.0.0.1:{port}")] = f"127.0.0.1:{_free_port()}"
+    procs = [start(0, args), start(1, args)]
+    try:
+        outs = [p.communicate(timeout=300) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    assert "resuming from step" in outs[0][0]
+    assert json.loads((wd / "results.json").read_text())["train_steps"] == 60
