@@ -4,8 +4,10 @@
     python -m experiments.bench --json bench.json --torch-python /path/to/torch-venv/bin/python
 
 Measures, on this machine:
-  train_samples_per_s        gisnet train steps, batch 128, 12 neighbours per scene
+  train_samples_per_s        gisnet train steps, batch 128, 12 neighbours per scene, one device
   train_first_step_s         the first train step: tracing and compiling it
+  train_samples_per_s_devices  the same batch split across 1 and --devices CPU devices (the
+                             data-parallel step of train_ngsim --devices), side by side
   infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor
   infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor
   prepare_rows_per_s         reading + protocol + cache of synthetic NGSIM-size input
@@ -73,6 +75,35 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
         state, m = step(state, b)
     jax.block_until_ready(m)
     return steps * batch / (time.perf_counter() - t), compile_s
+
+
+def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devices: int) -> float:
+    """Training samples/s with each batch split across `devices` CPU devices (one sub-batch
+    of batch / devices scenes each, as `train_ngsim --devices` packs them)."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from gisnet_jax.models.factory import create_model, model_config
+    from gisnet_jax.training import TrainConfig, init_state, make_optimizer
+    from gisnet_jax.training.sharding import AXIS, make_mesh, replicate
+    from gisnet_jax.training.step import make_sharded_train_step
+
+    mesh = make_mesh()
+    parts = [synthetic_batch(batch // devices, nbrs, seed=i) for i in range(devices)]
+    b = jax.device_put(jax.tree.map(lambda *x: np.stack(x), *parts), NamedSharding(mesh, P(AXIS)))
+    mcfg = model_config(model_name)
+    cfg = TrainConfig()
+    tx = make_optimizer(cfg, cfg.max_steps)
+    state = replicate(init_state(create_model(mcfg), tx, parts[0], 0, cfg.ema), mesh)
+    step = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh)
+    for _ in range(5):
+        state, m = step(state, b)
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    for _ in range(steps):
+        state, m = step(state, b)
+    jax.block_until_ready(m)
+    return steps * batch / (time.perf_counter() - t)
 
 
 def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
@@ -174,8 +205,12 @@ def main(argv=None):
                         "generated once into the cache, about 0.9 GB)")
     p.add_argument("--prepare-minutes", type=float, default=15.0, help="simulated minutes per file (default 15)")
     p.add_argument("--torch-python", help="python of a venv with torch, to run the PyTorch reference side by side")
+    p.add_argument("--devices", type=int, default=2, help="CPU devices for the data-parallel figure (default 2; "
+                                                          "1 skips it)")
     a = p.parse_args(argv)
     import jax
+
+    jax.config.update("jax_num_cpu_devices", max(a.devices, 1))  # before anything starts the backend
 
     out = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
            "jax": jax.__version__, "backend": jax.default_backend(), "model": a.model, "batch": a.batch,
@@ -184,6 +219,11 @@ def main(argv=None):
     out["train_samples_per_s"], out["train_first_step_s"] = round(sps, 1), round(compile_s, 2)
     print(f"train: {out['train_samples_per_s']} samples/s (first step, with its compile: {compile_s:.1f} s)",
           flush=True)
+    out["train_samples_per_s_devices"] = {"1": out["train_samples_per_s"]}
+    if a.devices > 1:
+        sps_n = bench_train_devices(a.model, a.batch, a.nbrs, a.steps, a.devices)
+        out["train_samples_per_s_devices"][str(a.devices)] = round(sps_n, 1)
+        print(f"train on {a.devices} CPU devices: {sps_n:.1f} samples/s", flush=True)
     out.update(bench_infer(a.model, a.nbrs))
     print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
           f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)
@@ -197,6 +237,9 @@ def main(argv=None):
         out["torch_reference"] = ref
         out["speedup_vs_torch"] = {  # >1: this implementation is faster
             "train_samples_per_s": round(out["train_samples_per_s"] / ref["train_samples_per_s"], 2),
+            **({f"train_samples_per_s_{a.devices}_devices": round(
+                out["train_samples_per_s_devices"][str(a.devices)] / ref["train_samples_per_s"], 2)}
+               if a.devices > 1 else {}),
             "infer_latency_ms_p50": round(ref["infer_latency_ms_p50"] / out["infer_latency_ms_p50"], 2),
             "infer_samples_per_s_b1024": round(out["infer_samples_per_s_b1024"] / ref["infer_samples_per_s_b1024"], 2),
         }

@@ -22,13 +22,18 @@ TINY = {
 
 
 def readme_commands() -> list[str]:
+    """The command lines of README's bash blocks; the processes of one multi-process run
+    (consecutive lines with --coordinator) are one entry, joined by " & "."""
     text = README.read_text()
     lines = []
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
             line = line.split("  #")[0].strip()
             if line and not line.startswith(("pip install", "python -m pytest")):
-                lines.append(line)
+                if "--coordinator" in line and lines and "--coordinator" in lines[-1]:
+                    lines[-1] += " & " + line
+                else:
+                    lines.append(line)
     return lines
 
 
@@ -45,6 +50,24 @@ def test_the_readme_has_the_commands_it_promises():
 
 @pytest.mark.parametrize("cmd", readme_commands())
 def test_readme_command_runs(cmd, synth_dir, tmp_path):
+    if " & " in cmd:  # the processes of one run, started together on a free port
+        import socket
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        procs = [_start(part.replace("127.0.0.1:7777", f"127.0.0.1:{port}"), synth_dir, tmp_path)
+                 for part in cmd.split(" & ")]
+        for p in procs:
+            out, err = p.communicate(timeout=600)
+            assert p.returncode == 0, (cmd, err[-2000:])
+        return
+    r = _start(cmd, synth_dir, tmp_path)
+    out, err = r.communicate(timeout=600)
+    assert r.returncode == 0, (cmd, err[-2000:])
+
+
+def _start(cmd, synth_dir, tmp_path):
     from gisnet_jax.ablation import VARIANTS
 
     argv = shlex.split(cmd.replace("[", "").replace("]", ""))
@@ -60,5 +83,4 @@ def test_readme_command_runs(cmd, synth_dir, tmp_path):
     if script in ("train_ngsim", "ablation") and "--data-dir" not in argv:
         argv += ["--data-dir", str(synth_dir)]
     argv = [sys.executable if a == "python" else a for a in argv] + TINY[script]
-    r = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert r.returncode == 0, (cmd, r.stderr[-2000:])
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)

@@ -188,9 +188,11 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
     finally:
         for p in procs:
             p.kill()
-    assert procs[0].returncode != 0
-    assert "lost the other processes" in err and "start every process again" in err, err[-2000:]
-    assert "Traceback" not in err
+    # our one line and our exit status (a library may log a failed background checkpoint
+    # write before it, when the kill lands during a save)
+    assert procs[0].returncode == 3, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error: process 0 lost the other processes") and "start every process again" in last
     args[args.index(f"127.0.0.1:{port}")] = f"127.0.0.1:{_free_port()}"
     procs = [start(0, args), start(1, args)]
     try:
