@@ -62,11 +62,17 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
     tx = make_optimizer(cfg, cfg.max_steps)
     state = init_state(model, tx, b, 0, cfg.ema)
     step = make_train_step(model, tx, cfg.ema)
-    b = jax.device_put(b)
+    return _time_steps(step, state, jax.device_put(b), batch, steps)
+
+
+def _time_steps(step, state, b, batch: int, steps: int) -> tuple[float, float]:
+    """(samples/s over `steps` steps after 5 untimed ones, seconds of the first step)."""
+    import jax
+
     t = time.perf_counter()
     state, m = step(state, b)
     jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t
+    first_s = time.perf_counter() - t
     for _ in range(4):
         state, m = step(state, b)
     jax.block_until_ready(m)
@@ -74,7 +80,7 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
     for _ in range(steps):
         state, m = step(state, b)
     jax.block_until_ready(m)
-    return steps * batch / (time.perf_counter() - t), compile_s
+    return steps * batch / (time.perf_counter() - t), first_s
 
 
 def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devices: int) -> float:
@@ -96,14 +102,7 @@ def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devi
     tx = make_optimizer(cfg, cfg.max_steps)
     state = replicate(init_state(create_model(mcfg), tx, parts[0], 0, cfg.ema), mesh)
     step = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh)
-    for _ in range(5):
-        state, m = step(state, b)
-    jax.block_until_ready(m)
-    t = time.perf_counter()
-    for _ in range(steps):
-        state, m = step(state, b)
-    jax.block_until_ready(m)
-    return steps * batch / (time.perf_counter() - t)
+    return _time_steps(step, state, b, batch, steps)[0]
 
 
 def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
