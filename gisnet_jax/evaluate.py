@@ -14,8 +14,8 @@ import numpy as np
 from gisnet_jax.data.batching import BatchSpec, iterate_batches
 from gisnet_jax.data.protocol import Prepared
 
-__all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "make_eval_step",
-           "evaluate_split", "rmse_table_md"]
+__all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
+           "nll_ft_to_m", "make_eval_step", "evaluate_split", "rmse_table_md"]
 
 FT_TO_M = 0.3048
 HORIZONS_S = (1, 2, 3, 4, 5)
@@ -47,13 +47,43 @@ def rmse_from_predictions(pred: np.ndarray, fut: np.ndarray, mask: np.ndarray) -
     return rmse_from_sums(np.where(mask, err, 0.0).sum(0), mask.sum(0))
 
 
+def gaussian_terms(pred, fut):
+    """For bivariate normals pred [..., 5] = (mu_x, mu_y, sigma_x, sigma_y, rho) and truths
+    fut [..., 2]: (negative log-likelihood, squared Mahalanobis distance), elementwise.
+
+    NLL = log(2 pi sigma_x sigma_y sqrt(1 - rho^2)) + d2 / 2, with
+    d2 = (zx^2 + zy^2 - 2 rho zx zy) / (1 - rho^2) and z = (truth - mu) / sigma. The units of
+    the density are those of the positions (feet in the models; `nll_ft_to_m` converts)."""
+    zx = (fut[..., 0] - pred[..., 0]) / pred[..., 2]
+    zy = (fut[..., 1] - pred[..., 1]) / pred[..., 3]
+    rho = pred[..., 4]
+    one_m_r2 = 1.0 - rho * rho
+    d2 = (zx * zx + zy * zy - 2.0 * rho * zx * zy) / one_m_r2
+    nll = jnp.log(2.0 * jnp.pi * pred[..., 2] * pred[..., 3]) + 0.5 * jnp.log(one_m_r2) + 0.5 * d2
+    return nll, d2
+
+
+def nll_ft_to_m(nll_ft):
+    """The NLL of positions in metres from that of the same positions in feet: the density
+    per square metre is the density per square foot / 0.3048^2."""
+    return nll_ft + 2.0 * np.log(FT_TO_M)
+
+
 def make_eval_step(model):
+    """eval_step(variables, batch) -> (pred, per-step sums): squared error and count, and
+    for a Gaussian head also the NLL sum and the counts inside the 1- and 2-sigma ellipses."""
+
     @jax.jit
     def eval_step(variables, batch):
         pred = model.apply(variables, batch, train=False)
         mask = batch.fut_mask & batch.sample_mask[:, None]
-        err = jnp.sum((pred - batch.fut) ** 2, -1)
-        return pred, jnp.sum(jnp.where(mask, err, 0.0), 0), jnp.sum(mask, 0)
+        err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
+        per_step = lambda x: jnp.sum(jnp.where(mask, x, 0.0), 0)
+        sums = {"sq": per_step(err), "count": jnp.sum(mask, 0)}
+        if pred.shape[-1] == 5:
+            nll, d2 = gaussian_terms(pred, batch.fut)
+            sums.update(nll=per_step(nll), in_1sigma=per_step(d2 <= 1.0), in_2sigma=per_step(d2 <= 4.0))
+        return pred, sums
 
     return eval_step
 
@@ -62,26 +92,34 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
                    collect: bool = False, max_batches: int | None = None, progress: bool = False,
                    desc: str = "eval") -> dict:
     """RMSE over `indices` (in order). With collect=True also returns every prediction."""
-    sq = np.zeros(25)
-    cnt = np.zeros(25)
+    totals = {}
     preds, futs, masks, ids = [], [], [], []
     for i, batch in enumerate(iterate_batches(prep, indices, spec, shuffle=False, progress=progress, desc=desc)):
         if max_batches is not None and i >= max_batches:
             break
-        pred, s, c = eval_step(variables, batch)
-        sq += np.asarray(s, np.float64)
-        cnt += np.asarray(c)
+        pred, sums = eval_step(variables, batch)
+        for k, v in sums.items():
+            totals[k] = totals.get(k, 0.0) + np.asarray(v, np.float64)
         if collect:
             k = int(batch.sample_mask.sum())
             preds.append(np.asarray(pred)[:k])
             futs.append(batch.fut[:k])
             masks.append(batch.fut_mask[:k])
             ids.append(batch.sample_index[:k])
-    out = {"rmse_m_per_step": rmse_from_sums(sq, cnt), "n": int(cnt[0])}
+    cnt = totals.get("count", np.zeros(25))
+    out = {"rmse_m_per_step": rmse_from_sums(totals.get("sq", np.zeros(25)), cnt), "n": int(cnt[0])}
     out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
+    if "nll" in totals:
+        per = lambda k: totals[k] / np.maximum(cnt, 1)
+        out["nll_per_step"] = nll_ft_to_m(per("nll"))
+        out["nll"] = out["nll_per_step"][list(HORIZON_STEPS)]
+        out["coverage_1sigma"] = per("in_1sigma")[list(HORIZON_STEPS)]
+        out["coverage_2sigma"] = per("in_2sigma")[list(HORIZON_STEPS)]
     if collect:
         cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)
-        out["pred"] = cat(preds, (0, 25, 2), np.float32)
+        out["pred"] = cat(preds, (0, 25, 2), np.float32)[..., :2]  # the means
+        if "nll" in totals:
+            out["pred_dist"] = cat(preds, (0, 25, 5), np.float32)
         out["fut"] = cat(futs, (0, 25, 2), np.float32)
         out["mask"] = cat(masks, (0, 25), bool)
         out["sample_index"] = cat(ids, (0,), np.int32)
@@ -100,6 +138,17 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
         lines.append(f"| **{name}** | this run, {r['split']} split, n = {r['n_test']:,} | "
                      + " | ".join(f"{v:.2f}" for v in r["rmse_m"]) + " |")
     opts = ", ".join(f"{k}={v}" for k, v in sorted(options.items()))
-    return ("# RMSE (m) at 1-5 s\n\n" + head + "\n".join(lines) + "\n\n"
+    prob = [r for r in rows if "nll" in r]
+    extra = ""
+    if prob:  # the Gaussian head's likelihood and calibration
+        extra = ("\nNegative log-likelihood of the truth (positions in m; lower is better) and the share of truths "
+                 "inside the 1- and 2-sigma ellipses (nominal 39% and 86%):\n\n"
+                 "| model | | 1 s | 2 s | 3 s | 4 s | 5 s |\n| --- | --- | --- | --- | --- | --- | --- |\n")
+        for r in prob:
+            name = DISPLAY.get(r["model"], r["model"])
+            for key, label, fmt in (("nll", "NLL", "{:.2f}"), ("coverage_1sigma", "in 1 sigma", "{:.0%}"),
+                                    ("coverage_2sigma", "in 2 sigma", "{:.0%}")):
+                extra += f"| {name} | {label} | " + " | ".join(fmt.format(v) for v in r[key]) + " |\n"
+    return ("# RMSE (m) at 1-5 s\n\n" + head + "\n".join(lines) + "\n" + extra + "\n"
             f"This run: data {data_desc}; options: {opts}.\n\n"
             "Published rows are the paper's numbers on real NGSIM and are not comparable with runs on other data.\n")

@@ -105,13 +105,18 @@ class Predictor:
 
     # -- prediction ---------------------------------------------------------------------
     def predict(self, hist, nbr_hist=None, nbr_cell=None, nbr_scene=None, *, units: str = "ft",
-                check: bool = True) -> np.ndarray:
+                check: bool = True, return_distribution: bool = False):
         """hist [B, 16, 2]; nbr_hist [N, 16, 2], nbr_cell [N], nbr_scene [N] (scene of each
-        neighbour, default 0) -> predicted future [B, 25, 2] in `units`.
+        neighbour, default 0) -> predicted future [B, 25, 2] in `units` (the means, for a model
+        with a Gaussian head).
 
         units: "ft" (the protocol's, default) or "m"; inputs and outputs are in these units.
         check: the frame checks of `frame_problems` (shapes, dtypes and NaN are always checked).
+        return_distribution: a dict {"mean" [B, 25, 2], "sigma" [B, 25, 2], "rho" [B, 25]}
+        instead (models with `--head gaussian` only).
         """
+        if return_distribution and getattr(self.model_config, "head", "deterministic") != "gaussian":
+            raise PredictorInputError("return_distribution=True needs a model trained with --head gaussian")
         if units not in UNITS:
             raise PredictorInputError(f"units={units!r}; expected one of {', '.join(UNITS)}")
         scale = UNITS[units]
@@ -130,8 +135,11 @@ class Predictor:
             sample_index=np.zeros(B, np.int32),
         )
         self.compiled_shapes.add((B, N))
-        out = self._fn(self.variables, jax.device_put(batch, self.device))
-        return np.asarray(out)[:b] / np.float32(scale)
+        out = np.asarray(self._fn(self.variables, jax.device_put(batch, self.device)))[:b]
+        mean = out[..., :2] / np.float32(scale)
+        if not return_distribution:
+            return mean
+        return {"mean": mean, "sigma": out[..., 2:4] / np.float32(scale), "rho": out[..., 4]}
 
     def predict_scene(self, hist, nbr_hist=None, nbr_cell=None, *, units: str = "ft",
                       check: bool = True) -> np.ndarray:

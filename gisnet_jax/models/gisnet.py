@@ -32,6 +32,7 @@ SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
 ENC_INPUTS = ("position", "position_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
+HEADS = ("deterministic", "gaussian")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,6 +68,9 @@ class ModelConfig:
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"
     branch_norm: bool = False
+    # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
+    # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
+    head: str = "deterministic"
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -79,6 +83,8 @@ class ModelConfig:
             raise ValueError(f"unknown output {self.output!r}; valid: {', '.join(OUTPUT_KINDS)}")
         if self.enc_input not in ENC_INPUTS:
             raise ValueError(f"unknown encoder input {self.enc_input!r}; valid: {', '.join(ENC_INPUTS)}")
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
         if self.fuse_norm not in FUSE_NORMS:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
         if not (self.use_traj or self.social != "none" or self.use_info):
@@ -90,7 +96,8 @@ class ModelConfig:
 
 
 class TrajectoryModel(nn.Module):
-    """(variables, batch) -> predicted future [B, 25, 2] in feet."""
+    """(variables, batch) -> predicted future [B, 25, 2] in feet, or with the Gaussian head
+    [B, 25, 5]: (mu_x, mu_y, sigma_x, sigma_y, rho), means and deviations in feet."""
 
     config: ModelConfig
     # the mesh axis the batch is split over (under shard_map), or None on one device: batch
@@ -139,13 +146,21 @@ class TrajectoryModel(nn.Module):
             x = leaky_relu(x)
         if cfg.dropout > 0:
             x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
-        out = Decoder(cfg.dec_dim, 25, cfg.decoder, name="decoder")(x)
+        gaussian = cfg.head == "gaussian"
+        raw = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")(x)
+        out = raw[..., :2]
         if cfg.output == "position":
-            return out * scale
-        out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
-        if cfg.output == "cv_residual":
-            out = out + ConstantVelocityKF(steps=out.shape[1])(batch)
-        return out
+            out = out * scale
+        else:
+            out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
+            if cfg.output == "cv_residual":
+                out = out + ConstantVelocityKF(steps=out.shape[1])(batch)
+        if not gaussian:
+            return out
+        # deviations of the order of a step's scale at zero output; rho strictly inside (-1, 1)
+        sigma = jnp.exp(jnp.clip(raw[..., 2:4], -8.0, 8.0)) * (scale / 10.0)
+        rho = 0.99 * jnp.tanh(raw[..., 4:5])
+        return jnp.concatenate([out, sigma, rho], axis=-1)
 
 
 def encoder_input(hist: Array, scale: Array, kind: str) -> Array:

@@ -14,7 +14,7 @@ import json
 from gisnet_jax.data.protocol import ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, OUTPUT_KINDS, SOCIAL_KINDS
+from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, HEADS, OUTPUT_KINDS, SOCIAL_KINDS
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -39,6 +39,7 @@ class TrainConfig:
     branch_norm: bool | None = None
     output: str | None = None
     enc_input: str | None = None
+    head: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -68,6 +69,9 @@ class TrainConfig:
     # a global batch is this many sub-batches, each with its own neighbour budget; a run on D
     # devices needs D to divide it or be a multiple of it (see training/sharding.py)
     batch_shards: int = 1
+    # with the Gaussian head: MSE on the means for this many steps, then the negative
+    # log-likelihood (None: the first half of training), as CS-LSTM pre-trains
+    mse_steps: int | None = None
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -75,6 +79,12 @@ class TrainConfig:
 
     def model_overrides(self) -> dict:
         return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
+
+    def nll_from(self, total_steps: int) -> int | None:
+        """The first step trained by NLL (None: a deterministic model, MSE throughout)."""
+        if self.head != "gaussian":
+            return None
+        return self.mse_steps if self.mse_steps is not None else total_steps // 2
 
     def protocol(self) -> ProtocolOptions:
         return ProtocolOptions(neighbours_all_splits=self.neighbours_all_splits,
@@ -93,7 +103,7 @@ class TrainConfig:
 
 
 # options added later that leave a run's name as it was at their default
-_NEUTRAL = {"batch_shards": 1}
+_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None}
 
 
 def build_model(config: TrainConfig):
@@ -152,6 +162,8 @@ ABLATION_FLAGS = (
                                                            "extrapolation")),
     ("--enc-input", "enc_input", dict(choices=ENC_INPUTS, help="encoder input per history point: (x, y) as in the "
                                                                "paper, or also the velocity")),
+    ("--head", "head", dict(choices=HEADS, help="output per step: deterministic (x, y), or a bivariate normal "
+                                                "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
 )
 
 DATA_FLAGS = (
@@ -178,6 +190,8 @@ TRAIN_FLAGS = (
     ("--eval-every", "eval_every", dict(type=int, help="steps between validation and checkpoints")),
     ("--patience", "patience", dict(type=int, help="early stopping after this many evaluations without "
                                                   "improvement")),
+    ("--mse-steps", "mse_steps", dict(type=int, help="with --head gaussian: MSE steps before the NLL (default: "
+                                                    "half of training)")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
                                                           "budget: one per device (default: --devices)")),
 )

@@ -26,7 +26,7 @@ import numpy as np
 from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch
 from gisnet_jax.data.protocol import Prepared
 from gisnet_jax.errors import GisnetError, TrainingDivergedError
-from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, rmse_table_md
+from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_to_m, rmse_table_md
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
 from gisnet_jax.models.factory import create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
@@ -193,10 +193,13 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     if meta.get("stopped") or step >= run.total:
         return state, meta
     cfg = run.config
+    # the step the loss turns from MSE to NLL (Gaussian head), kept with the checkpoints
+    nll_from = meta.setdefault("nll_from", cfg.nll_from(run.total))
     if run.mesh is None:
-        train_step = make_train_step(run.model, run.tx, cfg.ema)
+        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from)
     else:
-        train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh)
+        train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh,
+                                             nll_from)
     validator = _Validator(run)
     batches = _Batches(run)
     out = _Progress(run, step, progress)
@@ -205,7 +208,7 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
         while step < run.total:
             state, m = train_step(state, batches.next(meta))
             step += 1
-            window.append(m["loss"])
+            window.append(m)
             if on_step is not None:
                 on_step(step, m)
             evaluate = step % cfg.eval_every == 0 or step == run.total
@@ -216,8 +219,11 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
             stop = False
             if evaluate:
                 state, val = validator(state, step)
-                improved, stop = _judge(meta, val, step, cfg.patience)
-                rec.update(val_rmse_m=[round(float(x), 4) for x in val], val_mean_rmse_m=round(float(np.mean(val)), 4))
+                improved, stop = _judge(meta, val["rmse_m"], step, cfg.patience)
+                rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]],
+                           val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4))
+                if "nll" in val:
+                    rec["val_nll_m"] = [round(float(x), 4) for x in val["nll"]]
                 run.store.save(step, state, meta, best=improved)
                 out.evaluation(step, rec, improved)
             if run.primary:
@@ -275,17 +281,22 @@ class _Validator:
             raise TrainingDivergedError(f"the parameters became NaN or Inf at step {step}; the last good checkpoint "
                                         f"in {self.run.store.latest.directory} is intact. Try a lower --lr")
         val = evaluate_split(self.eval_step, variables, self.run.prep, self.run.val_idx, self.run.eval_spec)
-        return state, val["rmse_m"]
+        return state, val
 
 
 def _summarise(run: Run, window: list, step: int, meta: dict, out: "_Progress") -> dict:
     """The metrics.jsonl record of the steps since the last one; stops on a NaN or Inf loss."""
-    losses = np.asarray([np.asarray(local_copy(x)) for x in window])
+    window = [{k: float(np.asarray(local_copy(v))) for k, v in m.items()} for m in window]
+    losses = np.array([m["loss"] for m in window] + [m["nll"] for m in window if "nll" in m])
     if not np.all(np.isfinite(losses)):
         raise TrainingDivergedError(f"the loss became {losses[~np.isfinite(losses)][0]} at or before step {step}; the "
                                     f"last good checkpoint in {run.store.latest.directory} is intact. Try a lower --lr")
-    rec = {"step": step, "epoch": meta["epoch"], "loss_ft2": float(losses.mean()),
-           "train_rmse_m": float(np.sqrt(losses.mean()) * FT_TO_M), "steps_per_s": round(out.rate(step), 2)}
+    mse = float(np.mean([m["loss"] for m in window]))
+    rec = {"step": step, "epoch": meta["epoch"], "loss_ft2": mse, "train_rmse_m": float(np.sqrt(mse) * FT_TO_M),
+           "steps_per_s": round(out.rate(step), 2)}
+    if meta.get("nll_from") is not None:
+        rec["phase"] = "nll" if step > meta["nll_from"] else "mse"
+        rec["train_nll_m"] = round(float(nll_ft_to_m(np.mean([m["nll"] for m in window]))), 4)
     out.summary(step, rec)
     return rec
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from gisnet_jax.errors import GisnetError
-from gisnet_jax.evaluate import FT_TO_M
+from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.training.config import TrainConfig
 
 __all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step", "make_bn_recompute",
@@ -53,71 +53,78 @@ def eval_variables(state: TrainState) -> dict:
 def masked_mse(pred, batch):
     """Mean squared error (ft^2) over valid future steps of real scenes."""
     mask = batch.fut_mask & batch.sample_mask[:, None]
-    err = jnp.sum((pred - batch.fut) ** 2, -1)
+    err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)  # the means, for a Gaussian head
     return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
-def make_train_step(model, tx, ema: float = 0.0):
+def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None):
     """train_step(state, batch) -> (state, metrics); jitted, donating the state.
 
-    With ema > 0 the state also keeps an exponential moving average of the parameters,
-    with decay min(ema, (1 + step) / (10 + step)) so that early steps are not averaged in
-    for long.
+    The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
+    `nll_from` on, the negative log-likelihood. With ema > 0 the state also keeps an
+    exponential moving average of the parameters, with decay min(ema, (1 + step) / (10 + step))
+    so that early steps are not averaged in for long.
     """
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (sse, (count, batch_stats)), grads = _sse_and_grads(model, state.params, state.batch_stats, rng, batch)
-        return _apply_gradients(state, tx, ema, sse / count, jax.tree.map(lambda g: g / count, grads), batch_stats)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from)
+        return _apply_gradients(state, tx, ema, sums, jax.tree.map(lambda g: g / sums["count"], grads))
 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def make_sharded_train_step(model, tx, ema: float, mesh):
+def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None):
     """The same step with the batch split across the devices of `mesh` (leading axis of every
     batch leaf: one device part each). `model` must be built with the mesh's axis name, so
-    that batch norm and dropout see the global batch. The squared-error sums, valid-step
-    counts and gradients are summed across devices before the mean: the step is that of the
-    global batch, to float tolerance."""
+    that batch norm and dropout see the global batch. The loss sums, valid-step counts and
+    gradients are summed across devices before the mean: the step is that of the global
+    batch, to float tolerance."""
     from jax.sharding import PartitionSpec as P
 
     from gisnet_jax.training.sharding import AXIS
 
-    def local(params, batch_stats, rng, batch):
+    def local(state, rng, batch):
         batch = jax.tree.map(lambda x: x[0], batch)
-        (sse, (count, new_stats)), grads = _sse_and_grads(model, params, batch_stats, rng, batch)
-        count = jax.lax.psum(count, AXIS)
-        grads = jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / count, grads)
-        return jax.lax.psum(sse, AXIS) / count, grads, new_stats
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from)
+        sums = {k: (v if k == "batch_stats" else jax.lax.psum(v, AXIS)) for k, v in sums.items()}
+        return sums, jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / sums["count"], grads)
 
     # check_vma=False: gradients of the replicated parameters are not summed implicitly; the
     # explicit psum above is the only reduction (see docs: a doubled gradient otherwise)
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(), P(AXIS)), out_specs=(P(), P(), P()),
-                            check_vma=False)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(P(), P(), P(AXIS)), out_specs=(P(), P()), check_vma=False)
 
     def train_step(state: TrainState, batch):
-        rng = jax.random.fold_in(state.rng, state.step)
-        loss, grads, batch_stats = sharded(state.params, state.batch_stats, rng, batch)
-        return _apply_gradients(state, tx, ema, loss, grads, batch_stats)
+        sums, grads = sharded(state, jax.random.fold_in(state.rng, state.step), batch)
+        return _apply_gradients(state, tx, ema, sums, grads)
 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def _sse_and_grads(model, params, batch_stats, rng, batch):
-    """Summed squared error (ft^2) over valid future steps, their count, the new batch-norm
-    statistics, and the gradient of the sum."""
+def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None):
+    """(summed loss, sums), and the gradient of the summed loss: sums holds the squared error
+    (ft^2) and, for a Gaussian head, the NLL over valid future steps, their count and the new
+    batch-norm statistics."""
 
-    def sse_fn(p):
-        pred, updates = model.apply({"params": p, "batch_stats": batch_stats}, batch, train=True,
+    def loss_fn(p):
+        pred, updates = model.apply({"params": p, "batch_stats": state.batch_stats}, batch, train=True,
                                     rngs={"dropout": rng}, mutable=["batch_stats"])
         mask = batch.fut_mask & batch.sample_mask[:, None]
-        sse = jnp.sum(jnp.where(mask, jnp.sum((pred - batch.fut) ** 2, -1), 0.0))
-        return sse, (jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype), updates.get("batch_stats", batch_stats))
+        total = lambda x: jnp.sum(jnp.where(mask, x, 0.0))
+        sse = total(jnp.sum((pred[..., :2] - batch.fut) ** 2, -1))
+        sums = {"sse": sse, "count": jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype),
+                "batch_stats": updates.get("batch_stats", state.batch_stats)}
+        loss = sse
+        if nll_from is not None:
+            sums["nll"] = total(gaussian_terms(pred, batch.fut)[0])
+            loss = jnp.where(state.step >= nll_from, sums["nll"], sse)
+        return loss, sums
 
-    return jax.value_and_grad(sse_fn, has_aux=True)(params)
+    return jax.value_and_grad(loss_fn, has_aux=True)(state.params)
 
 
-def _apply_gradients(state: TrainState, tx, ema: float, loss, grads, batch_stats):
+def _apply_gradients(state: TrainState, tx, ema: float, sums: dict, grads):
+    """The optimiser and average update from mean gradients; metrics from the sums."""
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     if ema > 0:
@@ -126,9 +133,12 @@ def _apply_gradients(state: TrainState, tx, ema: float, loss, grads, batch_stats
         ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema_params, params)
     else:
         ema_params = state.ema_params
-    metrics = {"loss": loss, "rmse_m": jnp.sqrt(loss) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
-    return state.replace(step=state.step + 1, params=params, ema_params=ema_params, batch_stats=batch_stats,
-                         opt_state=opt_state), metrics
+    mse = sums["sse"] / sums["count"]
+    metrics = {"loss": mse, "rmse_m": jnp.sqrt(mse) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
+    if "nll" in sums:
+        metrics["nll"] = sums["nll"] / sums["count"]
+    return state.replace(step=state.step + 1, params=params, ema_params=ema_params,
+                         batch_stats=sums["batch_stats"], opt_state=opt_state), metrics
 
 
 def make_bn_recompute(model):

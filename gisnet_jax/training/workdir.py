@@ -134,6 +134,8 @@ def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res
             "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
             "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
             "n_test": res["n"], "data": data_desc,
+            **{k: [round(float(v), 4) for v in res[k]] for k in ("nll", "coverage_1sigma", "coverage_2sigma")
+               if k in res},
             "options": {**data_config.protocol().to_dict(), **config.model_overrides()},
             "variant": variant_name(config)}
 

@@ -1,0 +1,109 @@
+"""The Gaussian head: its NLL is the bivariate normal's, padding changes nothing, and a run
+resumes exactly across the switch from MSE to NLL."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.evaluate import gaussian_terms, nll_ft_to_m
+from gisnet_jax.models import create_model, model_config
+from gisnet_jax.training import TrainConfig, train_and_evaluate
+
+
+def _params(rng, n):
+    return np.stack([rng.normal(0, 5, n), rng.normal(0, 5, n), rng.uniform(0.3, 4, n), rng.uniform(0.3, 4, n),
+                     rng.uniform(-0.95, 0.95, n)], -1)
+
+
+def test_nll_is_the_bivariate_normal_density():
+    rng = np.random.default_rng(0)
+    p, x = _params(rng, 200), rng.normal(0, 6, (200, 2))
+    nll, d2 = (np.asarray(a, np.float64) for a in gaussian_terms(jnp.asarray(p), jnp.asarray(x)))
+    for i in range(200):  # the density from the covariance matrix, written out
+        mx, my, sx, sy, r = p[i]
+        cov = np.array([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]])
+        d = x[i] - [mx, my]
+        m2 = d @ np.linalg.solve(cov, d)
+        log_density = -0.5 * m2 - np.log(2 * np.pi * np.sqrt(np.linalg.det(cov)))
+        np.testing.assert_allclose(nll[i], -log_density, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(d2[i], m2, rtol=1e-4, atol=1e-4)
+    # metres: the density per square metre
+    np.testing.assert_allclose(nll_ft_to_m(nll[0]), -np.log(np.exp(-nll[0]) / 0.3048 ** 2), rtol=1e-6)
+
+
+def test_nll_and_ellipses_against_samples():
+    """Samples of each normal: their mean NLL is its entropy, and 1 - exp(-1/2) and
+    1 - exp(-2) of them fall inside the 1- and 2-sigma ellipses."""
+    rng = np.random.default_rng(1)
+    for mx, my, sx, sy, r in _params(rng, 4):
+        cov = np.array([[sx * sx, r * sx * sy], [r * sx * sy, sy * sy]])
+        x = rng.multivariate_normal([mx, my], cov, size=200_000)
+        p = jnp.broadcast_to(jnp.asarray([mx, my, sx, sy, r], jnp.float32), (len(x), 5))
+        nll, d2 = (np.asarray(a, np.float64) for a in gaussian_terms(p, jnp.asarray(x, jnp.float32)))
+        entropy = np.log(2 * np.pi * np.e * np.sqrt(np.linalg.det(cov)))
+        np.testing.assert_allclose(nll.mean(), entropy, atol=0.01)
+        np.testing.assert_allclose((d2 <= 1).mean(), 1 - np.exp(-0.5), atol=0.005)
+        np.testing.assert_allclose((d2 <= 4).mean(), 1 - np.exp(-2.0), atol=0.005)
+
+
+def test_gaussian_head_shapes_and_padding(prepared):
+    from test_models import _pad_batch, _vars
+
+    b = small_batch(prepared[0], 8)
+    bp = _pad_batch(b, 17, 5)
+    model = create_model(model_config("gisnet", head="gaussian", dropout=0.0))
+    v = _vars(model, b)
+    out = jax.jit(lambda v, x: model.apply(v, x, train=False))(v, b)
+    assert out.shape == (8, 25, 5)
+    assert np.all(out[..., 2:4] > 0) and np.all(np.abs(out[..., 4]) < 1)
+    outp = jax.jit(lambda v, x: model.apply(v, x, train=False))(v, bp)
+    np.testing.assert_allclose(outp[:8], out, rtol=1e-5, atol=1e-4)
+
+    def nll(p, x):
+        pred = model.apply({**v, "params": p}, x, train=True, mutable=["batch_stats"])[0]
+        mask = x.fut_mask & x.sample_mask[:, None]
+        return jnp.sum(jnp.where(mask, gaussian_terms(pred, x.fut)[0], 0.0)) / jnp.sum(mask)
+
+    g = jax.jit(jax.grad(nll))
+    ga, gb = g(v["params"], b), g(v["params"], bp)
+    scale = max(float(np.abs(x).max()) for x in jax.tree.leaves(ga))
+    for x, y in zip(jax.tree.leaves(ga), jax.tree.leaves(gb)):
+        np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-5 * scale)
+
+
+def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
+    cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", mse_steps=15, batch_size=16, max_steps=30,
+                      eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
+    quiet = dict(log=lambda *a: None, progress=False)
+    a = train_and_evaluate(cfg, tmp_path / "a", **quiet)
+
+    def die(step, m):
+        if step == 25:
+            raise KeyboardInterrupt  # after the switch at 15 and the checkpoint at 20
+
+    with pytest.raises(KeyboardInterrupt):
+        train_and_evaluate(cfg, tmp_path / "b", on_step=die, **quiet)
+    b = train_and_evaluate(cfg, tmp_path / "b", **quiet)
+    for k in ("rmse_m", "nll", "coverage_2sigma"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-5)
+    recs = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["phase"] for r in recs if r["step"] in (10, 20, 30)] == ["mse", "nll", "nll"]
+    assert all("val_nll_m" in r for r in recs if "val_rmse_m" in r)
+
+    from gisnet_jax.data.cache import prepare
+    from gisnet_jax.inference import load_predictor
+
+    pred = load_predictor(tmp_path / "a")
+    bt = small_batch(prepare(synth_dir, tmp_path / "c", log=lambda *a: None)[0], 4, split="test")
+    n = int(bt.nbr_mask.sum())
+    dist = pred.predict(bt.hist[:4], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n], return_distribution=True,
+                        check=False)
+    assert dist["mean"].shape == (4, 25, 2) and dist["sigma"].shape == (4, 25, 2) and dist["rho"].shape == (4, 25)
+    m = pred.predict(bt.hist[:4] * 0.3048, bt.nbr_hist[:n] * 0.3048, bt.nbr_cell[:n], bt.nbr_scene[:n], units="m",
+                     check=False, return_distribution=True)
+    np.testing.assert_allclose(m["sigma"], dist["sigma"] * 0.3048, rtol=1e-3)
+    np.testing.assert_allclose(m["rho"], dist["rho"], rtol=1e-3, atol=1e-5)
