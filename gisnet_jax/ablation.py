@@ -35,6 +35,10 @@ VARIANTS = {
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
     "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
+    # probabilistic output: a bivariate normal per step (MSE, then NLL)
+    "gisnet-gaussian": ("gisnet", {"head": "gaussian"}),
+    "cs_lstm-gaussian": ("cs_lstm", {"head": "gaussian"}),
+    "v_lstm-gaussian": ("v_lstm", {"head": "gaussian"}),
     # the recipe before the schedule, the parameter average and the CV residual
     "gisnet-paper_recipe": ("gisnet", PAPER_RECIPE),
     "cs_lstm-paper_recipe": ("cs_lstm", PAPER_RECIPE),
@@ -112,6 +116,10 @@ def _summarise(runs: dict) -> dict:
         arr = np.array([r["rmse_m"] for r in rs])
         out[v] = {"rmse_m_per_seed": arr.round(4).tolist(), "mean_rmse_m": arr.mean(0).round(4).tolist(),
                   "std_rmse_m": arr.std(0).round(4).tolist(), "n_test": rs[0]["n_test"]}
+        for key in ("nll", "coverage_2sigma"):  # models with a Gaussian head
+            if all(key in r for r in rs):
+                a = np.array([r[key] for r in rs])
+                out[v][f"mean_{key}"], out[v][f"std_{key}"] = a.mean(0).round(4).tolist(), a.std(0).round(4).tolist()
     for ref in ("cs_lstm", "cv"):
         if ref in out:
             for v in out:
@@ -129,6 +137,15 @@ def ablation_markdown(res: dict) -> str:
         imp = lambda k: " / ".join("-" if x is None else f"{x:+.1f}" for x in s.get(k, [])) or "n/a"
         lines.append(f"| {v} | " + " | ".join(cells) + f" | {imp('improvement_vs_cs_lstm_pct')} | "
                      f"{imp('improvement_vs_cv_pct')} |")
+    prob = {v: x for v, x in res["variants"].items() if "mean_nll" in x}
+    if prob:
+        lines += ["", "Gaussian heads: NLL of the truth (positions in m, mean ± std over seeds) and the share of "
+                  "truths inside the 2-sigma ellipse (nominal 86%):", "",
+                  "| variant | NLL 1 s | 2 s | 3 s | 4 s | 5 s | in 2 sigma, 1-5 s |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for v, x in prob.items():
+            lines.append(f"| {v} | " + " | ".join(f"{m:.2f} ± {d:.2f}" for m, d in zip(x["mean_nll"], x["std_nll"]))
+                         + " | " + " ".join(f"{c:.0%}" for c in x["mean_coverage_2sigma"]) + " |")
     lines += ["", "Improvement = (reference - variant) / reference per horizon, as the paper reports it "
               "(positive: lower RMSE than the reference).", "",
               "Published (paper's Table I, real NGSIM, not comparable with other data):", "",

@@ -107,3 +107,17 @@ def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
                      check=False, return_distribution=True)
     np.testing.assert_allclose(m["sigma"], dist["sigma"] * 0.3048, rtol=1e-3)
     np.testing.assert_allclose(m["rho"], dist["rho"], rtol=1e-3, atol=1e-5)
+
+
+def test_ablation_table_gains_nll_columns():
+    from gisnet_jax.ablation import _summarise, ablation_markdown
+
+    run = lambda r, nll: {"rmse_m": [r] * 5, "n_test": 10, "nll": [nll] * 5, "coverage_2sigma": [0.8] * 5}
+    summary = _summarise({"gisnet-gaussian": [run(1.0, 2.0), run(1.2, 3.0)], "cv": [{"rmse_m": [2.0] * 5,
+                                                                                     "n_test": 10}]})
+    g = summary["gisnet-gaussian"]
+    np.testing.assert_allclose(g["mean_nll"], 2.5)
+    np.testing.assert_allclose(g["std_nll"], 0.5)
+    assert "mean_nll" not in summary["cv"]
+    md = ablation_markdown({"variants": summary, "seeds": [0, 1], "data": "d", "budget": {}, "options": {}})
+    assert "| gisnet-gaussian | 2.50 ± 0.50 |" in md and "80% 80% 80% 80% 80%" in md
