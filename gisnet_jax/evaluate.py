@@ -118,8 +118,6 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
     if collect:
         cat = lambda xs, shape, dt: np.concatenate(xs) if xs else np.zeros(shape, dt)
         out["pred"] = cat(preds, (0, 25, 2), np.float32)[..., :2]  # the means
-        if "nll" in totals:
-            out["pred_dist"] = cat(preds, (0, 25, 5), np.float32)
         out["fut"] = cat(futs, (0, 25, 2), np.float32)
         out["mask"] = cat(masks, (0, 25), bool)
         out["sample_index"] = cat(ids, (0,), np.int32)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches, make_batch
+from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches
 from gisnet_jax.data.protocol import Prepared
 from gisnet_jax.errors import GisnetError, TrainingDivergedError
 from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_to_m, rmse_table_md
@@ -32,7 +32,7 @@ from gisnet_jax.models.factory import create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
 from gisnet_jax.training.config import TrainConfig, build_model
 from gisnet_jax.training.data import batch_spec, load_data
-from gisnet_jax.training.sharding import (AXIS, GlobalBatches, concat_batches, device_spec, local_copy, make_mesh,
+from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
                                           plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
                                       make_sharded_train_step, make_train_step)
@@ -258,9 +258,7 @@ class _Batches:
         meta["batch"] += 1
         if self.to_devices is not None:
             return self.to_devices(subs)
-        if len(subs) == 1:
-            return make_batch(r.prep, subs[0], r.spec)
-        return concat_batches([make_batch(r.prep, s, r.spec) for s in subs])
+        return device_parts(r.prep, subs, r.spec, 1)[0]  # every sub-batch on the one device
 
 
 class _Validator:

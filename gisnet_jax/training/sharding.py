@@ -89,6 +89,8 @@ def device_spec(sub: BatchSpec, shards: int, devices: int) -> BatchSpec:
 
 def concat_batches(parts: list[Batch]) -> Batch:
     """One batch of the padded parts in order (scene slots and neighbour slots concatenated)."""
+    if len(parts) == 1:
+        return parts[0]
     sizes = [len(p.sample_mask) for p in parts]
     total = sum(sizes)
     offsets = np.cumsum([0] + sizes[:-1])

@@ -18,8 +18,8 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.training.config import TrainConfig
 
-__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step", "make_bn_recompute",
-           "learning_rate", "make_optimizer"]
+__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step",
+           "make_bn_recompute", "learning_rate", "make_optimizer"]
 
 
 @flax.struct.dataclass
