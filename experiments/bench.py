@@ -46,7 +46,7 @@ def synthetic_batch(batch: int, nbrs: int, seed: int = 0):
     return Batch(rng.normal(size=(batch, 16, 2)).astype(np.float32), rng.normal(size=(batch, 25, 2)).astype(np.float32),
                  np.ones((batch, 25), bool), np.ones(batch, bool), rng.normal(size=(n, 16, 2)).astype(np.float32),
                  cells, np.repeat(np.arange(batch), nbrs).astype(np.int32), np.ones(n, bool),
-                 np.arange(batch, dtype=np.int32))
+                 np.arange(batch, dtype=np.int32), np.zeros(batch, np.int32))
 
 
 def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[float, float]:

@@ -13,13 +13,16 @@ import sys
 
 from gisnet_jax.cli import run_cli
 from gisnet_jax.data.cache import prepare
-from gisnet_jax.data.protocol import ProtocolOptions
+from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
+from gisnet_jax.training.config import TrainConfig
 
 
 def add_protocol_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--neighbours-all-splits", action="store_true",
-                   help="take neighbours from all vehicles of a dataset (the reference drops neighbours whose "
-                        "vehicle id is in another split)")
+    p.add_argument("--neighbours", choices=NEIGHBOURS, default=TrainConfig.neighbours,
+                   help="which vehicles may be neighbours: leak_free (training samples see training vehicles "
+                        "only, evaluated samples also those of the splits before theirs), split (the CS-LSTM "
+                        f"reference: the sample's own split) or all (default {TrainConfig.neighbours}, as in "
+                        "training)")
     p.add_argument("--keep-us101-lanes", action="store_true",
                    help="keep US-101 lane ids >= 6 apart (the reference merges them into lane 6)")
     p.add_argument("--strict", action="store_true",
@@ -27,7 +30,7 @@ def add_protocol_flags(p: argparse.ArgumentParser) -> None:
 
 
 def protocol_options(a) -> ProtocolOptions:
-    return ProtocolOptions(neighbours_all_splits=a.neighbours_all_splits, merge_us101_lanes=not a.keep_us101_lanes)
+    return ProtocolOptions(neighbours=a.neighbours, merge_us101_lanes=not a.keep_us101_lanes)
 
 
 def main(argv=None):

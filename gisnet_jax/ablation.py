@@ -39,6 +39,9 @@ VARIANTS = {
     "gisnet-gaussian": ("gisnet", {"head": "gaussian"}),
     "cs_lstm-gaussian": ("cs_lstm", {"head": "gaussian"}),
     "v_lstm-gaussian": ("v_lstm", {"head": "gaussian"}),
+    # CS-LSTM(M): six maneuver-conditioned modes and the maneuver head
+    "gisnet-maneuvers": ("gisnet", {"head": "gaussian", "maneuvers": True}),
+    "cs_lstm-maneuvers": ("cs_lstm", {"head": "gaussian", "maneuvers": True}),
     # the recipe before the schedule, the parameter average and the CV residual
     "gisnet-paper_recipe": ("gisnet", PAPER_RECIPE),
     "cs_lstm-paper_recipe": ("cs_lstm", PAPER_RECIPE),
@@ -116,10 +119,14 @@ def _summarise(runs: dict) -> dict:
         arr = np.array([r["rmse_m"] for r in rs])
         out[v] = {"rmse_m_per_seed": arr.round(4).tolist(), "mean_rmse_m": arr.mean(0).round(4).tolist(),
                   "std_rmse_m": arr.std(0).round(4).tolist(), "n_test": rs[0]["n_test"]}
-        for key in ("nll", "coverage_2sigma"):  # models with a Gaussian head
+        for key in ("nll", "coverage_2sigma", "minade_m", "minfde_m"):  # NLL: models with a Gaussian head
             if all(key in r for r in rs):
                 a = np.array([r[key] for r in rs])
                 out[v][f"mean_{key}"], out[v][f"std_{key}"] = a.mean(0).round(4).tolist(), a.std(0).round(4).tolist()
+        if all("maneuver_accuracy" in r for r in rs):
+            for k in ("lateral", "longitudinal"):
+                a = np.array([r["maneuver_accuracy"][k] for r in rs])
+                out[v][f"mean_{k}_accuracy"] = round(float(a.mean()), 4)
     for ref in ("cs_lstm", "cv"):
         if ref in out:
             for v in out:
@@ -146,6 +153,14 @@ def ablation_markdown(res: dict) -> str:
         for v, x in prob.items():
             lines.append(f"| {v} | " + " | ".join(f"{m:.2f} ± {d:.2f}" for m, d in zip(x["mean_nll"], x["std_nll"]))
                          + " | " + " ".join(f"{c:.0%}" for c in x["mean_coverage_2sigma"]) + " |")
+    man = {v: x for v, x in res["variants"].items() if "mean_lateral_accuracy" in x}
+    if man:
+        lines += ["", "Maneuver modes: accuracy of the maneuver head (mean over seeds), and the smallest average "
+                  "and final displacement error over the six modes (m):", "",
+                  "| variant | lateral | longitudinal | minADE | minFDE |", "| --- | --- | --- | --- | --- |"]
+        for v, x in man.items():
+            lines.append(f"| {v} | {x['mean_lateral_accuracy']:.1%} | {x['mean_longitudinal_accuracy']:.1%} | "
+                         f"{x['mean_minade_m']:.2f} | {x['mean_minfde_m']:.2f} |")
     lines += ["", "Improvement = (reference - variant) / reference per horizon, as the paper reports it "
               "(positive: lower RMSE than the reference).", "",
               "Published (paper's Table I, real NGSIM, not comparable with other data):", "",

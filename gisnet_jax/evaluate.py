@@ -13,12 +13,15 @@ import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, iterate_batches
 from gisnet_jax.data.protocol import Prepared
+from gisnet_jax.models.gisnet import N_LAT, N_LON
 
 __all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
-           "nll_ft_to_m", "make_eval_step", "evaluate_split", "rmse_table_md"]
+           "nll_ft_to_m", "make_eval_step", "evaluate_split", "maneuver_accuracy", "rmse_table_md"]
 
 FT_TO_M = 0.3048
 HORIZONS_S = (1, 2, 3, 4, 5)
+LAT_CLASSES = ("keep", "left", "right")
+LON_CLASSES = ("normal", "braking")
 HORIZON_STEPS = (4, 9, 14, 19, 24)  # 0-based indices of steps 5, 10, 15, 20, 25
 
 # The paper's Table I (RMSE in metres), published numbers on NGSIM US-101 + I-80.
@@ -70,22 +73,53 @@ def nll_ft_to_m(nll_ft):
 
 
 def make_eval_step(model):
-    """eval_step(variables, batch) -> (pred, per-step sums): squared error and count, and
-    for a Gaussian head also the NLL sum and the counts inside the 1- and 2-sigma ellipses."""
+    """eval_step(variables, batch) -> (pred, sums): per-step squared error and count, summed
+    minimum average and final displacement errors over the modes; for a Gaussian head also
+    the NLL sum and the counts inside the 1- and 2-sigma ellipses; with maneuvers also the
+    squared error of the probability-weighted mean and the maneuver confusion counts.
+
+    With maneuvers, `pred` (and the RMSE and ellipses) is the most likely mode's, and the NLL
+    that of the six-mode mixture (CS-LSTM(M)'s test likelihood)."""
 
     @jax.jit
     def eval_step(variables, batch):
-        pred = model.apply(variables, batch, train=False)
+        out = model.apply(variables, batch, train=False)
+        pred = out["pred"] if isinstance(out, dict) else out
         mask = batch.fut_mask & batch.sample_mask[:, None]
         err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
         per_step = lambda x: jnp.sum(jnp.where(mask, x, 0.0), 0)
         sums = {"sq": per_step(err), "count": jnp.sum(mask, 0)}
+        modes = out["modes"] if isinstance(out, dict) else pred[:, None]
+        sums.update(_displacement_sums(modes[..., :2], batch))
         if pred.shape[-1] == 5:
             nll, d2 = gaussian_terms(pred, batch.fut)
+            if isinstance(out, dict):  # the mixture: -log sum_m p_m N_m(truth)
+                nll_modes = gaussian_terms(modes, batch.fut[:, None])[0]  # [B, 6, 25]
+                nll = -jax.nn.logsumexp(out["mode_logp"][:, :, None] - nll_modes, axis=1)
             sums.update(nll=per_step(nll), in_1sigma=per_step(d2 <= 1.0), in_2sigma=per_step(d2 <= 4.0))
+        if isinstance(out, dict):
+            p = jnp.exp(out["mode_logp"])[:, :, None, None]
+            sums["sq_weighted"] = per_step(jnp.sum((jnp.sum(p * modes[..., :2], 1) - batch.fut) ** 2, -1))
+            real = batch.sample_mask.astype(jnp.int32)
+            for name, k, true in (("lat", N_LAT, batch.maneuver % N_LAT), ("lon", N_LON, batch.maneuver // N_LAT)):
+                guess = jnp.argmax(out[f"{name}_logp"], -1)
+                sums[f"confusion_{name}"] = jnp.zeros((k, k), jnp.int32).at[true, guess].add(real)
         return pred, sums
 
     return eval_step
+
+
+def _displacement_sums(modes, batch):
+    """Summed over real scenes: the smallest average displacement error over the modes
+    (modes [B, K, 25, 2]) and the smallest final one (at each scene's last valid step), ft."""
+    mask = batch.fut_mask & batch.sample_mask[:, None]
+    dist = jnp.sqrt(jnp.sum((modes - batch.fut[:, None]) ** 2, -1) + 1e-12)  # [B, K, 25]
+    n = jnp.sum(mask, -1)
+    ade = jnp.sum(jnp.where(mask[:, None], dist, 0.0), -1) / jnp.maximum(n, 1)[:, None]
+    last = jnp.maximum(n - 1, 0)  # futures are valid from the first step up to the track's end
+    fde = jnp.take_along_axis(dist, jnp.broadcast_to(last[:, None, None], dist.shape[:2] + (1,)), -1)[..., 0]
+    real = (n > 0).astype(dist.dtype)
+    return {"ade": jnp.sum(jnp.min(ade, 1) * real), "fde": jnp.sum(jnp.min(fde, 1) * real), "scenes": jnp.sum(real)}
 
 
 def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, spec: BatchSpec, *,
@@ -109,8 +143,14 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
     cnt = totals.get("count", np.zeros(25))
     out = {"rmse_m_per_step": rmse_from_sums(totals.get("sq", np.zeros(25)), cnt), "n": int(cnt[0])}
     out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
+    per = lambda k: totals[k] / np.maximum(cnt, 1)
+    scenes = max(float(totals.get("scenes", 0.0)), 1.0)
+    out["minade_m"] = float(totals.get("ade", 0.0)) / scenes * FT_TO_M
+    out["minfde_m"] = float(totals.get("fde", 0.0)) / scenes * FT_TO_M
+    if "sq_weighted" in totals:
+        out["rmse_weighted_m"] = rmse_from_sums(totals["sq_weighted"], cnt)[list(HORIZON_STEPS)]
+        out["maneuver_accuracy"] = maneuver_accuracy(totals["confusion_lat"], totals["confusion_lon"])
     if "nll" in totals:
-        per = lambda k: totals[k] / np.maximum(cnt, 1)
         out["nll_per_step"] = nll_ft_to_m(per("nll"))
         out["nll"] = out["nll_per_step"][list(HORIZON_STEPS)]
         out["coverage_1sigma"] = per("in_1sigma")[list(HORIZON_STEPS)]
@@ -122,6 +162,15 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
         out["mask"] = cat(masks, (0, 25), bool)
         out["sample_index"] = cat(ids, (0,), np.int32)
     return out
+
+
+def maneuver_accuracy(confusion_lat, confusion_lon) -> dict:
+    """Accuracies and confusion tables (rows: true class, columns: predicted) of the maneuver head."""
+    lat, lon = np.asarray(confusion_lat, np.int64), np.asarray(confusion_lon, np.int64)
+    acc = lambda c: float(np.trace(c) / max(c.sum(), 1))
+    return {"lateral": acc(lat), "longitudinal": acc(lon),
+            "lateral_classes": list(LAT_CLASSES), "longitudinal_classes": list(LON_CLASSES),
+            "confusion_lateral": lat.tolist(), "confusion_longitudinal": lon.tolist()}
 
 
 def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
@@ -147,6 +196,20 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
             for key, label, fmt in (("nll", "NLL", "{:.2f}"), ("coverage_1sigma", "in 1 sigma", "{:.0%}"),
                                     ("coverage_2sigma", "in 2 sigma", "{:.0%}")):
                 extra += f"| {name} | {label} | " + " | ".join(fmt.format(v) for v in r[key]) + " |\n"
+    for r in rows:
+        if "maneuver_accuracy" not in r:
+            continue
+        name, acc = DISPLAY.get(r["model"], r["model"]), r["maneuver_accuracy"]
+        extra += (f"\n{name} (M): the RMSE above is the most likely mode's; the probability-weighted mean of the six "
+                  "modes gives " + " ".join(f"{v:.2f}" for v in r["rmse_weighted_m"]) + " m at 1-5 s. The NLL is "
+                  f"the six-mode mixture's; the ellipses the most likely mode's. minADE {r['minade_m']:.2f} m, minFDE "
+                  f"{r['minfde_m']:.2f} m over the six modes. Maneuver accuracy: lateral {acc['lateral']:.1%}, "
+                  f"longitudinal {acc['longitudinal']:.1%}; confusion (rows true, columns predicted):\n\n")
+        for kind in ("lateral", "longitudinal"):
+            classes, conf = acc[f"{kind}_classes"], acc[f"confusion_{kind}"]
+            extra += f"| {kind} | " + " | ".join(classes) + " |\n|" + " --- |" * (len(classes) + 1) + "\n"
+            extra += "".join(f"| {c} | " + " | ".join(f"{x:,}" for x in row) + " |\n" for c, row in zip(classes, conf))
+            extra += "\n"
     return ("# RMSE (m) at 1-5 s\n\n" + head + "\n".join(lines) + "\n" + extra + "\n"
             f"This run: data {data_desc}; options: {opts}.\n\n"
             "Published rows are the paper's numbers on real NGSIM and are not comparable with runs on other data.\n")

@@ -113,7 +113,11 @@ class Predictor:
         units: "ft" (the protocol's, default) or "m"; inputs and outputs are in these units.
         check: the frame checks of `frame_problems` (shapes, dtypes and NaN are always checked).
         return_distribution: a dict {"mean" [B, 25, 2], "sigma" [B, 25, 2], "rho" [B, 25]}
-        instead (models with `--head gaussian` only).
+        instead (models with `--head gaussian` only); with maneuvers "mean", "sigma" and "rho"
+        are the most likely mode's, and the dict also holds every mode, "mode_mean"
+        [B, 6, 25, 2], "mode_sigma" [B, 6, 25, 2], "mode_rho" [B, 6, 25], and "mode_prob"
+        [B, 6]. Mode m is lateral maneuver m % 3 (keep, left, right) and longitudinal
+        m // 3 (normal, braking).
         """
         if return_distribution and getattr(self.model_config, "head", "deterministic") != "gaussian":
             raise PredictorInputError("return_distribution=True needs a model trained with --head gaussian")
@@ -133,13 +137,20 @@ class Predictor:
             nbr_scene=np.concatenate([nbr_scene, np.full(N - n, B, np.int32)]),
             nbr_mask=np.arange(N) < n,
             sample_index=np.zeros(B, np.int32),
+            maneuver=np.zeros(B, np.int32),
         )
         self.compiled_shapes.add((B, N))
-        out = np.asarray(self._fn(self.variables, jax.device_put(batch, self.device)))[:b]
+        raw = self._fn(self.variables, jax.device_put(batch, self.device))
+        out = np.asarray(raw["pred"] if isinstance(raw, dict) else raw)[:b]
         mean = out[..., :2] / np.float32(scale)
         if not return_distribution:
             return mean
-        return {"mean": mean, "sigma": out[..., 2:4] / np.float32(scale), "rho": out[..., 4]}
+        dist = {"mean": mean, "sigma": out[..., 2:4] / np.float32(scale), "rho": out[..., 4]}
+        if isinstance(raw, dict):
+            modes = np.asarray(raw["modes"])[:b]
+            dist.update(mode_mean=modes[..., :2] / np.float32(scale), mode_sigma=modes[..., 2:4] / np.float32(scale),
+                        mode_rho=modes[..., 4], mode_prob=np.exp(np.asarray(raw["mode_logp"])[:b]))
+        return dist
 
     def predict_scene(self, hist, nbr_hist=None, nbr_cell=None, *, units: str = "ft",
                       check: bool = True) -> np.ndarray:
@@ -232,7 +243,7 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     dummy = Batch(np.zeros((1, T_HIST, 2), np.float32), np.zeros((1, T_FUT, 2), np.float32),
                   np.zeros((1, T_FUT), bool), np.ones(1, bool), np.zeros((N_CELLS + 1, T_HIST, 2), np.float32),
                   np.zeros(N_CELLS + 1, np.int32), np.ones(N_CELLS + 1, np.int32), np.zeros(N_CELLS + 1, bool),
-                  np.zeros(1, np.int32))
+                  np.zeros(1, np.int32), np.zeros(1, np.int32))
     tconf = train_config_from_dict(saved["config"])
     state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
     if is_trainable(mcfg):

@@ -129,6 +129,91 @@ def _trajectory_figure(plt, prep, chosen, d, path, cv_pred=None):
     plt.close(fig)
 
 
+def _distributions(run: Path, prep, d: dict, chosen: dict) -> dict:
+    """The predicted distributions of the chosen scenes, from the run's best checkpoint."""
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+    from gisnet_jax.inference import load_predictor
+
+    predictor = load_predictor(run)
+    idx = np.asarray([int(d["sample_index"][k]) for k in chosen.values()])
+    b = make_batch(prep, idx, BatchSpec(len(idx), max(int(prep.nbr_counts()[idx].sum()), 1)))
+    m = b.nbr_mask
+    return predictor.predict(b.hist, b.nbr_hist[m], b.nbr_cell[m], b.nbr_scene[m], check=False,
+                             return_distribution=True)
+
+
+def _ellipse(ax, mean, sigma, rho, k: float, **kw):
+    """The k-sigma ellipse of one step, drawn on (along the road, lateral) axes."""
+    from matplotlib.patches import Ellipse
+
+    sx, sy = sigma
+    cov = np.array([[sy * sy, rho * sx * sy], [rho * sx * sy, sx * sx]])  # (along, lateral)
+    w, v = np.linalg.eigh(cov)
+    angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
+    ax.add_patch(Ellipse((mean[1], mean[0]), 2 * k * np.sqrt(w[1]), 2 * k * np.sqrt(w[0]), angle=angle, **kw))
+
+
+def _uncertainty_figure(plt, prep, chosen, d, dist, path):
+    """One panel a scene: history, truth, the predicted mean with its 1- and 2-sigma ellipses
+    at 1-5 s; with maneuvers, every mode's mean path, its width by its probability."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from gisnet_jax.data.batching import HIST_OFFSETS
+    from gisnet_jax.evaluate import LAT_CLASSES, LON_CLASSES
+
+    sec = np.arange(4, 25, 5)
+    fig, axes = plt.subplots(len(chosen), 1, figsize=(8, 2.4 * len(chosen) + 0.9), squeeze=False,
+                             constrained_layout=True)
+    for j, (ax, (name, k)) in enumerate(zip(axes[:, 0], chosen.items())):
+        s = int(d["sample_index"][k])
+        r = int(prep.s_row[s])
+        rx, ry = prep.x[r], prep.y[r]
+        m = d["mask"][k]
+        hr = r + HIST_OFFSETS
+        mean, sigma, rho = dist["mean"][j], dist["sigma"][j], dist["rho"][j]
+        ys = np.r_[prep.y[hr] - ry, d["fut"][k][m, 1], mean[:, 1] - 2 * sigma[:, 1], mean[:, 1] + 2 * sigma[:, 1]]
+        lo, hi = ys.min(), ys.max()
+        pad = max(0.05 * (hi - lo), (60.0 - (hi - lo)) / 2, 5.0)
+        for b in np.arange(np.floor((rx - 20) / LANE_FT), np.ceil((rx + 20) / LANE_FT) + 1) * LANE_FT:
+            ax.axhline(b - rx, color="0.75", lw=0.8, zorder=0)
+        for t in sec:
+            _ellipse(ax, mean[t], sigma[t], rho[t], 2.0, fc="tab:blue", alpha=0.12, ec="none")
+            _ellipse(ax, mean[t], sigma[t], rho[t], 1.0, fc="tab:blue", alpha=0.25, ec="tab:blue", lw=0.6)
+        title = ""
+        if "mode_prob" in dist:
+            p = dist["mode_prob"][j]
+            for mode in np.argsort(p):
+                path_m = dist["mode_mean"][j, mode]
+                ax.plot(path_m[:, 1], path_m[:, 0], "-", color="tab:purple", lw=0.5 + 4.0 * p[mode],
+                        alpha=0.35 + 0.65 * p[mode], zorder=2)
+            best = int(np.argmax(p))
+            title = f"; most likely: {LAT_CLASSES[best % 3]}, {LON_CLASSES[best // 3]} ({p[best]:.0%})"
+        ax.plot(prep.y[hr] - ry, prep.x[hr] - rx, "k--", lw=1.6)
+        ax.plot(d["fut"][k][m, 1], d["fut"][k][m, 0], "r-", lw=1.8, zorder=3)
+        ms = sec[m[sec]]
+        ax.plot(d["fut"][k][ms, 1], d["fut"][k][ms, 0], "o", color="r", ms=3.5, zorder=3)
+        ax.plot(mean[:, 1], mean[:, 0], "b-", lw=1.5, zorder=3)
+        ax.plot(0, 0, "ks", ms=8)
+        ax.set_title(f"{name} (sample {s}){title}", fontsize=9)
+        ax.set_xlim(lo - pad, hi + pad)
+        ax.set_ylim(20, -20)
+        ax.set_ylabel("lateral (ft)")
+        ax.grid(axis="x", color="0.92")
+    axes[-1, 0].set_xlabel("along the road (ft), target at t = 0")
+    handles = [Line2D([], [], color="k", ls="--", lw=1.6, label="history (3 s)"),
+               Line2D([], [], color="r", lw=1.8, marker="o", ms=3.5, label="ground truth, dots each second"),
+               Line2D([], [], color="b", lw=1.5, label="predicted mean" + (" (most likely mode)" if "mode_prob" in dist
+                                                                           else "")),
+               Patch(fc="tab:blue", alpha=0.4, label="1 sigma at 1-5 s"), Patch(fc="tab:blue", alpha=0.15,
+                                                                                label="2 sigma")]
+    if "mode_prob" in dist:
+        handles.append(Line2D([], [], color="tab:purple", lw=2.5, label="the six maneuver modes, width by probability"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=3, fontsize=8, frameon=False)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
 def _curves(plt, recs, path):
     """Left: the training loss as an RMSE over all 25 future steps, train mode (dropout on),
     a mean over 25-step windows. Right: validation RMSE at each horizon, eval mode, best step
@@ -154,6 +239,12 @@ def _curves(plt, recs, path):
     lo = min([r["train_rmse_m"] for r in tr], default=0)
     a1.set_ylim(0, None if not tr else min(max(r["train_rmse_m"] for r in tr), 6 * lo + 1e-9))
     a2.set_ylim(0, None)
+    switch = next((r["step"] for r in tr if r.get("phase") == "nll"), None)
+    if switch is not None:  # a Gaussian head: MSE pre-training, then the NLL
+        for a in (a1, a2):
+            a.axvline(switch, color="tab:red", ls=":", lw=1.2)
+            a.annotate("MSE → NLL", (switch, 1.0), xycoords=("data", "axes fraction"), textcoords="offset points",
+                       xytext=(3, -10), fontsize=8, color="tab:red")
     a2.set_title("validation: RMSE at 1–5 s (eval mode, evaluated parameters)", fontsize=9)
     a2.set_xlabel("step")
     a2.set_ylabel("RMSE (m)")
@@ -252,6 +343,10 @@ def plot_workdir(workdir: str | Path, log=print) -> list[Path]:
             if chosen:
                 _trajectory_figure(plt, prep, chosen, d, target / "trajectories.png", cv_pred)
                 written.append(target / "trajectories.png")
+                if res.get("nll") is not None:  # a Gaussian head: ellipses (and modes)
+                    _uncertainty_figure(plt, prep, chosen, d, _distributions(run, prep, d, chosen),
+                                        target / "uncertainty.png")
+                    written.append(target / "uncertainty.png")
     for p in written:
         log(f"wrote {p}")
     return written

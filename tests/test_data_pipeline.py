@@ -60,13 +60,13 @@ def test_cache_reuse_rebuild_and_atomicity(synth_dir, tmp_path, monkeypatch):
     assert set(summary["samples"]) == {"train", "val", "test"}
     _, m2 = prepare(synth_dir, out, log=logs.append)
     assert "reusing" in logs[-1] and m2["key"] == m1["key"]
-    _, m3 = prepare(synth_dir, out, ProtocolOptions(neighbours_all_splits=True), log=logs.append)
+    _, m3 = prepare(synth_dir, out, ProtocolOptions(neighbours="all"), log=logs.append)
     assert m3["key"] != m1["key"] and "rebuilding" in logs[-2]
     # an input that changes invalidates the cache
     f = sorted(synth_dir.iterdir())[0]
     st = f.stat()
     os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-    _, m4 = prepare(synth_dir, out, ProtocolOptions(neighbours_all_splits=True), log=logs.append)
+    _, m4 = prepare(synth_dir, out, ProtocolOptions(neighbours="all"), log=logs.append)
     assert m4["key"] != m3["key"]
     # an interrupted write leaves the previous cache trusted and nothing half-written
     real_save = np.save

@@ -71,7 +71,7 @@ def _pad_batch(b: Batch, extra_nbrs: int, extra_scenes: int) -> Batch:
     return Batch(pad(b.hist, extra_scenes, 3.0), pad(b.fut, extra_scenes, 7.0), pad(b.fut_mask, extra_scenes, True),
                  pad(b.sample_mask, extra_scenes, False), pad(b.nbr_hist, extra_nbrs, 5.0),
                  pad(b.nbr_cell, extra_nbrs, 4), pad(scene, extra_nbrs, B2), pad(b.nbr_mask, extra_nbrs, False),
-                 pad(b.sample_index, extra_scenes, -1))
+                 pad(b.sample_index, extra_scenes, -1), pad(b.maneuver, extra_scenes, 5))
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
@@ -127,7 +127,7 @@ def _scene(b: Batch, s: int, budget: int = 39) -> Batch:
     m = np.arange(budget) < k
     return Batch(b.hist[s:s + 1], b.fut[s:s + 1], b.fut_mask[s:s + 1], b.sample_mask[s:s + 1],
                  np.where(m[:, None, None], b.nbr_hist[idx], 0.0), np.where(m, b.nbr_cell[idx], 0).astype(np.int32),
-                 np.where(m, 0, 1).astype(np.int32), m, b.sample_index[s:s + 1])
+                 np.where(m, 0, 1).astype(np.int32), m, b.sample_index[s:s + 1], b.maneuver[s:s + 1])
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
@@ -205,7 +205,8 @@ def test_cv_is_exact_on_constant_velocity():
     vel = np.array([[[1.5, 60.0]], [[-0.5, 20.0]], [[0.0, 0.0]]], np.float32)
     track = vel * t  # position 0 at t = 0
     b = Batch(track[:, :16], track[:, 16:], np.ones((3, 25), bool), np.ones(3, bool), np.zeros((1, 16, 2), np.float32),
-              np.zeros(1, np.int32), np.full(1, 3, np.int32), np.zeros(1, bool), np.arange(3, dtype=np.int32))
+              np.zeros(1, np.int32), np.full(1, 3, np.int32), np.zeros(1, bool), np.arange(3, dtype=np.int32),
+              np.zeros(3, np.int32))
     out = create_model("cv").apply({}, b)
     np.testing.assert_allclose(out, track[:, 16:], atol=1e-3)
 

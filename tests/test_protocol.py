@@ -8,7 +8,7 @@ import pytest
 
 from conftest import SHARED_NGSIM
 from gisnet_jax.data.batching import BatchSpec, make_batch
-from gisnet_jax.data.protocol import ProtocolOptions, build_samples
+from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions, build_samples
 from gisnet_jax.data.reader import read_ngsim
 
 
@@ -81,7 +81,9 @@ class Reference:
             grid[13 * col + _round((dy + 90) / 15)] = int(o.vid)  # a later vehicle overwrites
         nbrs = {}
         for cell, nv in grid.items():
-            if not self.options.neighbours_all_splits and self.split[nv] != self.split[v]:
+            rule = self.options.neighbours
+            if (rule == "split" and self.split[nv] != self.split[v]) or \
+                    (rule == "leak_free" and self.split[nv] > self.split[v]):
                 continue
             rows = [self.at(nv, t - 30 + 2 * i) for i in range(16)]
             if any(r is None for r in rows):
@@ -133,7 +135,7 @@ def _all_samples_count(datasets, options):
     return total
 
 
-@pytest.mark.parametrize("options", [ProtocolOptions(), ProtocolOptions(neighbours_all_splits=True)])
+@pytest.mark.parametrize("options", [ProtocolOptions(neighbours=n) for n in NEIGHBOURS])
 def test_samples_match_reference(synth_dir, options):
     datasets, _ = read_ngsim(synth_dir)
     prep, pick, n_nbrs = _check(datasets, options, 300)
@@ -150,9 +152,26 @@ def test_sample_membership_matches_reference(synth_dir):
 def test_all_splits_option_only_adds_neighbours(synth_dir):
     datasets, _ = read_ngsim(synth_dir)
     quirk = build_samples(datasets, ProtocolOptions())
-    alt = build_samples(datasets, ProtocolOptions(neighbours_all_splits=True))
+    alt = build_samples(datasets, ProtocolOptions(neighbours="all"))
     np.testing.assert_array_equal(quirk.s_row, alt.s_row)
     assert (alt.nbr_counts() >= quirk.nbr_counts()).all() and alt.nbr_counts().sum() > quirk.nbr_counts().sum()
+
+
+def test_leak_free_neighbours_keep_later_splits_out_of_training(synth_dir):
+    datasets, _ = read_ngsim(synth_dir)
+    quirk = build_samples(datasets, ProtocolOptions())
+    free = build_samples(datasets, ProtocolOptions(neighbours="leak_free"))
+    np.testing.assert_array_equal(quirk.s_row, free.s_row)
+    key = lambda rows: list(zip(free.row_ds[rows].tolist(), free.row_vid[rows].tolist()))  # ids repeat across files
+    vid_split = dict(zip(key(free.s_row), free.s_split.tolist()))  # every neighbour is also a target somewhere
+    nbr_split = np.array([vid_split[k] for k in key(free.nbr_row)])
+    owner_split = np.repeat(free.s_split, free.nbr_counts())
+    assert (nbr_split <= owner_split).all()  # never a neighbour from a later split
+    train = free.s_split == 0
+    np.testing.assert_array_equal(free.nbr_counts()[train], quirk.nbr_counts()[train])  # training as the reference
+    later = ~train
+    assert (free.nbr_counts()[later] >= quirk.nbr_counts()[later]).all()
+    assert free.nbr_counts()[free.s_split == 2].sum() > quirk.nbr_counts()[quirk.s_split == 2].sum()
 
 
 def test_us101_lane_merge_option(synth_dir):

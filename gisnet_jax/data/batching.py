@@ -39,6 +39,8 @@ class Batch(NamedTuple):
     nbr_scene: np.ndarray  # int32 [N] scene slot of each neighbour; B for padding
     nbr_mask: np.ndarray  # bool [N] real neighbours
     sample_index: np.ndarray  # int32 [B] index into the prepared samples; -1 for padding
+    maneuver: np.ndarray  # int32 [B] labelled maneuver, 3 * lon + lat (lat 0 keep, 1 left, 2 right; lon 0 normal,
+    # 1 braking; the protocol's labels minus one); 0 for padding and where unknown
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +120,9 @@ def make_batch(prep: Prepared, idx: np.ndarray, spec: BatchSpec) -> Batch:
     nbr_mask[:m] = True
     sample_index = np.full(B, -1, np.int32)
     sample_index[:k] = idx
-    return Batch(hist, fut, fut_mask, sample_mask, nbr_hist, nbr_cell, nbr_scene, nbr_mask, sample_index)
+    maneuver = np.zeros(B, np.int32)
+    maneuver[:k] = 3 * (prep.s_lon[idx].astype(np.int32) - 1) + prep.s_lat[idx].astype(np.int32) - 1
+    return Batch(hist, fut, fut_mask, sample_mask, nbr_hist, nbr_cell, nbr_scene, nbr_mask, sample_index, maneuver)
 
 
 def epoch_order(indices: np.ndarray, seed: int, epoch: int, shuffle: bool) -> np.ndarray:

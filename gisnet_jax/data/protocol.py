@@ -19,7 +19,7 @@ import numpy as np
 from gisnet_jax.data.reader import RawDataset
 
 __all__ = ["ProtocolOptions", "Prepared", "build_samples", "T_HIST", "T_FUT", "STEP", "GRID_ROWS", "GRID_COLS",
-           "N_CELLS", "SPLITS"]
+           "N_CELLS", "SPLITS", "NEIGHBOURS"]
 
 T_HIST = 16  # history points: 3 s at 5 Hz, the last one at t
 T_FUT = 25  # future points: 5 s at 5 Hz
@@ -31,21 +31,32 @@ N_CELLS = GRID_ROWS * GRID_COLS
 CELL_FT = 15.0
 REACH_FT = 90.0
 SPLITS = ("train", "val", "test")
+NEIGHBOURS = ("split", "all", "leak_free")
 
 
 @dataclasses.dataclass(frozen=True)
 class ProtocolOptions:
     """Options of the protocol. The defaults reproduce the CS-LSTM reference, quirks included.
 
-    neighbours_all_splits: False (reference): a neighbour whose vehicle id is in another split
-        has no track in the sample's split and is dropped. True: neighbours come from all
-        vehicles of the dataset.
+    neighbours: which vehicles may be a sample's neighbours.
+        "split" (reference): only those of the sample's own split; a neighbour whose vehicle
+        id is in another split has no track there and is dropped.
+        "all": every vehicle of the dataset (validation and test trajectories then appear as
+        inputs of training samples).
+        "leak_free": those of the sample's split and of the splits used before it: training
+        samples see training vehicles only, validation samples training and validation
+        vehicles, test samples every vehicle. No validation or test trajectory is ever a
+        training input, and evaluated scenes are as complete as the training scenes.
     merge_us101_lanes: True (reference): US-101 lanes 6 and above (auxiliary lane, ramps)
         become lane 6. False: lane ids are kept as recorded.
     """
 
-    neighbours_all_splits: bool = False
+    neighbours: str = "split"
     merge_us101_lanes: bool = True
+
+    def __post_init__(self):
+        if self.neighbours not in NEIGHBOURS:
+            raise ValueError(f"unknown neighbour rule {self.neighbours!r}; valid: {', '.join(NEIGHBOURS)}")
 
     def to_dict(self):
         return dataclasses.asdict(self)
@@ -204,8 +215,10 @@ def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:
         sp = samples[a:a + chunk]
         tgt, nb, cell = _grid_pairs(sp, f0, lane, y, y0, vid, order, comp, span, lanes_k)
         keep = nb - start[nb] >= HIST_FRAMES  # the neighbour needs all 16 history points
-        if not options.neighbours_all_splits:
+        if options.neighbours == "split":
             keep &= split[nb] == split[sp[tgt]]
+        elif options.neighbours == "leak_free":  # splits are ordered train, val, test
+            keep &= split[nb] <= split[sp[tgt]]
         nbr_t.append(tgt[keep] + a)
         nbr_n.append(nb[keep])
         nbr_c.append(cell[keep])

@@ -25,12 +25,16 @@ class Decoder(nn.Module):
     out_dim: int = 2  # per step: (x, y), or the 5 parameters of a bivariate normal
 
     @nn.compact
-    def __call__(self, enc: Array) -> Array:
+    def __call__(self, enc: Array, cond: Array | None = None) -> Array:
+        """enc [B, F]; cond [B, C]: conditioning codes (the maneuver's one-hots) added to the
+        input, or None."""
         b = enc.shape[0]
         if self.mode not in ("repeat", "autoregressive"):
             raise ValueError(f"unknown decoder mode {self.mode!r}; valid: 'repeat', 'autoregressive'")
         # The input is the same at every step: its gate projection is computed once.
         ge = nn.Dense(4 * self.hidden, name="input")(enc)
+        if cond is not None:
+            ge = ge + nn.Dense(4 * self.hidden, use_bias=False, name="condition")(cond)
         wh = self.param("recurrent", nn.initializers.orthogonal(), (self.hidden, 4 * self.hidden), enc.dtype)
         if self.mode == "repeat":
             hs = lstm_repeat(ge, wh, self.steps)  # [T, B, H]

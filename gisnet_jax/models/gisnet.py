@@ -26,13 +26,17 @@ from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention, so
 
 Array = jax.Array
 
-__all__ = ["ModelConfig", "TrajectoryModel"]
+__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "mode_codes"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
 ENC_INPUTS = ("position", "position_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
+# maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
+# m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
+N_LAT, N_LON = 3, 2
+N_MODES = N_LAT * N_LON
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +75,9 @@ class ModelConfig:
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
     head: str = "deterministic"
+    # CS-LSTM(M): a maneuver head (3 lateral, 2 longitudinal classes) from the fused encoding
+    # and a decoder conditioned on the maneuver's one-hot codes; needs the Gaussian head
+    maneuvers: bool = False
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -87,6 +94,8 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
         if self.fuse_norm not in FUSE_NORMS:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
+        if self.maneuvers and self.head != "gaussian":
+            raise ValueError("maneuvers need the Gaussian head (--head gaussian)")
         if not (self.use_traj or self.social != "none" or self.use_info):
             raise ValueError("at least one of x_traj, x_social and x_info must be on")
 
@@ -95,9 +104,21 @@ class ModelConfig:
         return self.social != "none" or self.use_info
 
 
+def mode_codes(dtype=jnp.float32) -> Array:
+    """The decoder's conditioning codes [6, 5] of the six modes: lateral then longitudinal one-hot."""
+    m = jnp.arange(N_MODES)
+    return jnp.concatenate([jax.nn.one_hot(m % N_LAT, N_LAT, dtype=dtype), jax.nn.one_hot(m // N_LAT, N_LON, dtype=dtype)],
+                           axis=-1)
+
+
 class TrajectoryModel(nn.Module):
     """(variables, batch) -> predicted future [B, 25, 2] in feet, or with the Gaussian head
-    [B, 25, 5]: (mu_x, mu_y, sigma_x, sigma_y, rho), means and deviations in feet."""
+    [B, 25, 5]: (mu_x, mu_y, sigma_x, sigma_y, rho), means and deviations in feet.
+
+    With maneuvers, a dict: "lat_logp" [B, 3] and "lon_logp" [B, 2] (log-probabilities), and
+    "pred" [B, 25, 5]: in training the branch of the labelled maneuver (`batch.maneuver`), in
+    evaluation that of the most likely mode; in evaluation also "modes" [B, 6, 25, 5] and
+    "mode_logp" [B, 6], every branch and its log-probability."""
 
     config: ModelConfig
     # the mesh axis the batch is split over (under shard_map), or None on one device: batch
@@ -147,20 +168,44 @@ class TrajectoryModel(nn.Module):
         if cfg.dropout > 0:
             x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
         gaussian = cfg.head == "gaussian"
-        raw = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")(x)
-        out = raw[..., :2]
-        if cfg.output == "position":
-            out = out * scale
-        else:
-            out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
-            if cfg.output == "cv_residual":
-                out = out + ConstantVelocityKF(steps=out.shape[1])(batch)
-        if not gaussian:
-            return out
-        # deviations of the order of a step's scale at zero output; rho strictly inside (-1, 1)
-        sigma = jnp.exp(jnp.clip(raw[..., 2:4], -8.0, 8.0)) * (scale / 10.0)
-        rho = 0.99 * jnp.tanh(raw[..., 4:5])
-        return jnp.concatenate([out, sigma, rho], axis=-1)
+        decoder = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")
+        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output == "cv_residual" else None
+        future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
+        if not cfg.maneuvers:
+            return future(decoder(x), cv)
+        lat_logp = jax.nn.log_softmax(nn.Dense(N_LAT, name="lat_head")(x))
+        lon_logp = jax.nn.log_softmax(nn.Dense(N_LON, name="lon_head")(x))
+        codes = mode_codes(x.dtype)
+        if train:  # the labelled maneuver's branch only, as CS-LSTM trains
+            pred = future(decoder(x, codes[batch.maneuver]), cv)
+            return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp}
+        # every branch: the six modes stacked along the batch axis, mode-major
+        rep = lambda a: None if a is None else jnp.tile(a, (N_MODES,) + (1,) * (a.ndim - 1))
+        modes = future(decoder(rep(x), jnp.repeat(codes, b, axis=0)), rep(cv))
+        modes = jnp.swapaxes(modes.reshape((N_MODES, b) + modes.shape[1:]), 0, 1)  # [B, 6, 25, 5]
+        mode_logp = (lon_logp[:, :, None] + lat_logp[:, None, :]).reshape(b, N_MODES)
+        best = jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)
+        pred = jnp.take_along_axis(modes, best[:, None, None, None], axis=1)[:, 0]
+        return {"pred": pred, "modes": modes, "mode_logp": mode_logp, "lat_logp": lat_logp, "lon_logp": lon_logp}
+
+
+def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig) -> Array:
+    """Positions [R, 25, 2] in feet (with the Gaussian head also the deviations and the
+    correlation, [R, 25, 5]) from the decoder's raw output; `cv` is the constant-velocity
+    extrapolation that a "cv_residual" output corrects."""
+    out = raw[..., :2]
+    if cfg.output == "position":
+        out = out * scale
+    else:
+        out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
+        if cfg.output == "cv_residual":
+            out = out + cv
+    if cfg.head != "gaussian":
+        return out
+    # deviations of the order of a step's scale at zero output; rho strictly inside (-1, 1)
+    sigma = jnp.exp(jnp.clip(raw[..., 2:4], -8.0, 8.0)) * (scale / 10.0)
+    rho = 0.99 * jnp.tanh(raw[..., 4:5])
+    return jnp.concatenate([out, sigma, rho], axis=-1)
 
 
 def encoder_input(hist: Array, scale: Array, kind: str) -> Array:

@@ -11,7 +11,7 @@ import dataclasses
 import hashlib
 import json
 
-from gisnet_jax.data.protocol import ProtocolOptions
+from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
 from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, HEADS, OUTPUT_KINDS, SOCIAL_KINDS
@@ -40,11 +40,14 @@ class TrainConfig:
     output: str | None = None
     enc_input: str | None = None
     head: str | None = None
+    maneuvers: bool | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
     synthetic_seed: int = 0
-    neighbours_all_splits: bool = False
+    # which vehicles may be neighbours (see ProtocolOptions): "leak_free" (default), "split"
+    # (the CS-LSTM reference: the sample's own split only) or "all"
+    neighbours: str = "leak_free"
     merge_us101_lanes: bool = True
     # optimisation
     batch_size: int = 128
@@ -87,7 +90,7 @@ class TrainConfig:
         return self.mse_steps if self.mse_steps is not None else total_steps // 2
 
     def protocol(self) -> ProtocolOptions:
-        return ProtocolOptions(neighbours_all_splits=self.neighbours_all_splits,
+        return ProtocolOptions(neighbours=self.neighbours,
                                merge_us101_lanes=self.merge_us101_lanes)
 
     def to_dict(self) -> dict:
@@ -103,7 +106,7 @@ class TrainConfig:
 
 
 # options added later that leave a run's name as it was at their default
-_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None}
+_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None}
 
 
 def build_model(config: TrainConfig):
@@ -123,6 +126,8 @@ LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac":
 def train_config_from_dict(d: dict) -> TrainConfig:
     """The TrainConfig of a saved dict (config.json's config), old workdirs included."""
     d = {**LEGACY_TRAIN_FIELDS, **d}
+    if "neighbours" not in d:  # before the three rules, a switch between the first two
+        d["neighbours"] = "all" if d.get("neighbours_all_splits") else "split"
     if "batch_norm" in d and "fuse_norm" not in d:
         d["fuse_norm"] = legacy_fuse_norm(d["batch_norm"])
     return TrainConfig(**{k: v for k, v in d.items() if k in TrainConfig.__dataclass_fields__})
@@ -164,14 +169,18 @@ ABLATION_FLAGS = (
                                                                "paper, or also the velocity")),
     ("--head", "head", dict(choices=HEADS, help="output per step: deterministic (x, y), or a bivariate normal "
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
+    ("--maneuvers", "maneuvers", dict(_ON_OFF, help="with --head gaussian: CS-LSTM(M)'s maneuver head (3 lateral, 2 "
+                                                    "longitudinal classes) and a decoder branch per maneuver")),
 )
 
 DATA_FLAGS = (
     ("--data-dir", "data_dir", dict(help="NGSIM file or folder (absent: synthetic US-101-like traffic, generated "
                                          "once)")),
     ("--synthetic-minutes", "synthetic_minutes", dict(type=float, help="simulated minutes of the synthetic default")),
-    ("--neighbours-all-splits", "neighbours_all_splits",
-     dict(action="store_true", help="neighbours from all vehicles (the reference drops those of other splits)")),
+    ("--neighbours", "neighbours",
+     dict(choices=NEIGHBOURS, help="which vehicles may be neighbours: leak_free (training samples see training "
+                                   "vehicles only, evaluated samples also those of the splits before theirs), "
+                                   "split (the CS-LSTM reference: the sample's own split) or all")),
     ("--keep-us101-lanes", "merge_us101_lanes",
      dict(action="store_false", help="do not merge US-101 lanes >= 6 into lane 6")),
 )

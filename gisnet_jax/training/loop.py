@@ -224,6 +224,9 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
                            val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4))
                 if "nll" in val:
                     rec["val_nll_m"] = [round(float(x), 4) for x in val["nll"]]
+                if "maneuver_accuracy" in val:
+                    acc = val["maneuver_accuracy"]
+                    rec.update(val_lat_accuracy=round(acc["lateral"], 4), val_lon_accuracy=round(acc["longitudinal"], 4))
                 run.store.save(step, state, meta, best=improved)
                 out.evaluation(step, rec, improved)
             if run.primary:
@@ -295,6 +298,8 @@ def _summarise(run: Run, window: list, step: int, meta: dict, out: "_Progress") 
     if meta.get("nll_from") is not None:
         rec["phase"] = "nll" if step > meta["nll_from"] else "mse"
         rec["train_nll_m"] = round(float(nll_ft_to_m(np.mean([m["nll"] for m in window]))), 4)
+    if "maneuver_ce" in window[0]:
+        rec["train_maneuver_ce"] = round(float(np.mean([m["maneuver_ce"] for m in window])), 4)
     out.summary(step, rec)
     return rec
 

@@ -97,7 +97,7 @@ def concat_batches(parts: list[Batch]) -> Batch:
     scene = [np.where(p.nbr_mask, p.nbr_scene + o, total) for p, o in zip(parts, offsets)]
     cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
     return Batch(cat("hist"), cat("fut"), cat("fut_mask"), cat("sample_mask"), cat("nbr_hist"), cat("nbr_cell"),
-                 np.concatenate(scene).astype(np.int32), cat("nbr_mask"), cat("sample_index"))
+                 np.concatenate(scene).astype(np.int32), cat("nbr_mask"), cat("sample_index"), cat("maneuver"))
 
 
 def split_batch(b: Batch, k: int) -> list[Batch]:
@@ -112,7 +112,7 @@ def split_batch(b: Batch, k: int) -> list[Batch]:
         out.append(Batch(b.hist[lo:hi], b.fut[lo:hi], b.fut_mask[lo:hi], b.sample_mask[lo:hi],
                          pad(b.nbr_hist, 0.0), pad(b.nbr_cell, 0),
                          np.concatenate([b.nbr_scene[sel] - lo, np.full(n - m, bsz, np.int32)]).astype(np.int32),
-                         pad(b.nbr_mask, False), b.sample_index[lo:hi]))
+                         pad(b.nbr_mask, False), b.sample_index[lo:hi], b.maneuver[lo:hi]))
     return out
 
 

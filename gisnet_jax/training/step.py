@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import optax
 
 from gisnet_jax.errors import GisnetError
+from gisnet_jax.data.protocol import T_FUT
 from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
+from gisnet_jax.models.gisnet import N_LAT
 from gisnet_jax.training.config import TrainConfig
 
 __all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step",
@@ -55,6 +57,15 @@ def masked_mse(pred, batch):
     mask = batch.fut_mask & batch.sample_mask[:, None]
     err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)  # the means, for a Gaussian head
     return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def maneuver_cross_entropy(out: dict, batch):
+    """(summed cross-entropy of the lateral and the longitudinal class, number of real scenes)."""
+    lat, lon = batch.maneuver % N_LAT, batch.maneuver // N_LAT
+    ce = -(jnp.take_along_axis(out["lat_logp"], lat[:, None], -1)[:, 0]
+           + jnp.take_along_axis(out["lon_logp"], lon[:, None], -1)[:, 0])
+    real = batch.sample_mask
+    return jnp.sum(jnp.where(real, ce, 0.0)), jnp.sum(real).astype(ce.dtype)
 
 
 def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None):
@@ -107,8 +118,9 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None):
     batch-norm statistics."""
 
     def loss_fn(p):
-        pred, updates = model.apply({"params": p, "batch_stats": state.batch_stats}, batch, train=True,
-                                    rngs={"dropout": rng}, mutable=["batch_stats"])
+        out, updates = model.apply({"params": p, "batch_stats": state.batch_stats}, batch, train=True,
+                                   rngs={"dropout": rng}, mutable=["batch_stats"])
+        pred = out["pred"] if isinstance(out, dict) else out
         mask = batch.fut_mask & batch.sample_mask[:, None]
         total = lambda x: jnp.sum(jnp.where(mask, x, 0.0))
         sse = total(jnp.sum((pred[..., :2] - batch.fut) ** 2, -1))
@@ -118,6 +130,11 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None):
         if nll_from is not None:
             sums["nll"] = total(gaussian_terms(pred, batch.fut)[0])
             loss = jnp.where(state.step >= nll_from, sums["nll"], sse)
+        if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
+            sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
+            # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds
+            # the mean cross-entropy to the mean NLL); the gradient is divided by the step count
+            loss = loss + T_FUT * sums["maneuver_ce"]
         return loss, sums
 
     return jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -137,6 +154,8 @@ def _apply_gradients(state: TrainState, tx, ema: float, sums: dict, grads):
     metrics = {"loss": mse, "rmse_m": jnp.sqrt(mse) * FT_TO_M, "grad_norm": optax.tree.norm(grads)}
     if "nll" in sums:
         metrics["nll"] = sums["nll"] / sums["count"]
+    if "maneuver_ce" in sums:
+        metrics["maneuver_ce"] = sums["maneuver_ce"] / jnp.maximum(sums["scenes"], 1.0)
     return state.replace(step=state.step + 1, params=params, ema_params=ema_params,
                          batch_stats=sums["batch_stats"], opt_state=opt_state), metrics
 

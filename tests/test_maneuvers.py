@@ -1,0 +1,151 @@
+"""Maneuver-conditioned modes (CS-LSTM(M) style): the one-hot changes only its own branch,
+padding changes nothing, the metrics are the ones they claim to be, and a run resumes
+exactly across the switch from MSE to NLL."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import small_batch
+from gisnet_jax.evaluate import make_eval_step, maneuver_accuracy
+from gisnet_jax.models import create_model, model_config
+from gisnet_jax.models.gisnet import N_MODES
+from gisnet_jax.training import TrainConfig, train_and_evaluate
+
+apply_eval = lambda model: jax.jit(lambda v, x: model.apply(v, x, train=False))
+
+
+def _model(**kw):
+    from test_models import _vars
+
+    model = create_model(model_config("gisnet", head="gaussian", maneuvers=True, dropout=0.0, **kw))
+    return model, _vars
+
+
+def test_maneuvers_need_the_gaussian_head():
+    with pytest.raises(ValueError, match="Gaussian head"):
+        model_config("gisnet", maneuvers=True)
+
+
+def test_the_one_hot_changes_only_its_own_branch(prepared):
+    # no batch norm, so that training mode (the labelled branch) and evaluation mode (all
+    # branches) normalise alike and can be compared
+    model, init = _model(fuse_norm="none")
+    b = small_batch(prepared[0], 8)
+    v = init(model, b)
+    train = jax.jit(lambda v, x: model.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(0)}))
+    out = apply_eval(model)(v, b)
+    assert out["modes"].shape == (8, N_MODES, 25, 5) and out["mode_logp"].shape == (8, N_MODES)
+    np.testing.assert_allclose(np.exp(out["mode_logp"]).sum(-1), 1.0, rtol=1e-5)
+    for labels in (np.zeros(8, np.int32), np.arange(8, dtype=np.int32) % N_MODES):
+        got = train(v, b._replace(maneuver=labels))["pred"]
+        np.testing.assert_allclose(got, np.asarray(out["modes"])[np.arange(8), labels], rtol=1e-4, atol=1e-3)
+    # one scene's label moves that scene's prediction and no other
+    base = np.asarray(train(v, b._replace(maneuver=np.zeros(8, np.int32)))["pred"])
+    moved = np.asarray(train(v, b._replace(maneuver=np.r_[0, 0, 0, 4, 0, 0, 0, 0].astype(np.int32)))["pred"])
+    np.testing.assert_array_equal(np.delete(moved, 3, 0), np.delete(base, 3, 0))
+    assert np.abs(moved[3] - base[3]).max() > 1e-3
+    # evaluation does not read the labels; the most likely mode is the returned prediction
+    other = apply_eval(model)(v, b._replace(maneuver=np.full(8, 5, np.int32)))
+    np.testing.assert_array_equal(other["modes"], out["modes"])
+    best = np.argmax(np.asarray(out["mode_logp"]), -1)
+    np.testing.assert_array_equal(out["pred"], np.asarray(out["modes"])[np.arange(8), best])
+
+
+def test_maneuver_heads_are_padding_invariant(prepared):
+    from test_models import _pad_batch
+
+    model, init = _model()
+    b = small_batch(prepared[0], 8)
+    bp = _pad_batch(b, 17, 5)
+    v = init(model, b)
+    out, outp = apply_eval(model)(v, b), apply_eval(model)(v, bp)
+    for k in ("modes", "mode_logp", "pred"):
+        np.testing.assert_allclose(np.asarray(outp[k])[:8], out[k], rtol=1e-5, atol=1e-4)
+
+
+def test_mixture_nll_displacements_and_confusion(prepared):
+    model, init = _model()
+    b = small_batch(prepared[0], 8)
+    v = init(model, b)
+    out = {k: np.asarray(x, np.float64) for k, x in apply_eval(model)(v, b).items()}
+    _, sums = make_eval_step(model)(v, b)
+    sums = {k: np.asarray(x, np.float64) for k, x in sums.items()}
+    mask = b.fut_mask & b.sample_mask[:, None]
+    # the mixture density written out: sum over modes of p_m times each bivariate normal
+    m = out["modes"]
+    mx, my, sx, sy, r = (m[..., i] for i in range(5))
+    dx, dy = (b.fut[:, None, :, 0] - mx) / sx, (b.fut[:, None, :, 1] - my) / sy
+    dens = np.exp(-(dx ** 2 + dy ** 2 - 2 * r * dx * dy) / (2 * (1 - r ** 2))) / (2 * np.pi * sx * sy * np.sqrt(1 - r ** 2))
+    nll = -np.log((np.exp(out["mode_logp"])[:, :, None] * dens).sum(1))
+    np.testing.assert_allclose(sums["nll"], np.where(mask, nll, 0).sum(0), rtol=1e-4, atol=1e-3)
+    # minADE / minFDE: the best of the six modes, per scene
+    dist = np.linalg.norm(m[..., :2] - b.fut[:, None], axis=-1)
+    n = mask.sum(-1)
+    ade = (np.where(mask[:, None], dist, 0).sum(-1) / n[:, None]).min(1)
+    fde = dist[np.arange(8), :, n - 1].min(1)
+    np.testing.assert_allclose([sums["ade"], sums["fde"], sums["scenes"]], [ade.sum(), fde.sum(), 8], rtol=1e-4)
+    # the probability-weighted mean
+    w = (np.exp(out["mode_logp"])[:, :, None, None] * m[..., :2]).sum(1)
+    np.testing.assert_allclose(sums["sq_weighted"], np.where(mask, ((w - b.fut) ** 2).sum(-1), 0).sum(0), rtol=1e-4,
+                               atol=1e-2)
+    # confusion: rows true, columns predicted; one count per real scene
+    lat_true, lon_true = b.maneuver % 3, b.maneuver // 3
+    want = np.zeros((3, 3), int)
+    np.add.at(want, (lat_true, np.argmax(out["lat_logp"], -1)), 1)
+    np.testing.assert_array_equal(sums["confusion_lat"], want)
+    assert sums["confusion_lon"].sum() == 8
+    acc = maneuver_accuracy(sums["confusion_lat"], sums["confusion_lon"])
+    assert acc["lateral"] == pytest.approx(np.trace(want) / 8)
+
+
+def test_labels_in_batches_are_the_protocols(prepared):
+    prep = prepared[0]
+    b = small_batch(prep, 64)
+    k = b.sample_mask
+    idx = b.sample_index[k]
+    np.testing.assert_array_equal(b.maneuver[k] % 3, prep.s_lat[idx] - 1)
+    np.testing.assert_array_equal(b.maneuver[k] // 3, prep.s_lon[idx] - 1)
+
+
+def test_maneuver_run_resumes_exactly_and_reports(synth_dir, tmp_path):
+    cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", maneuvers=True, mse_steps=15, batch_size=16,
+                      max_steps=30, eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
+    quiet = dict(log=lambda *a: None, progress=False)
+    a = train_and_evaluate(cfg, tmp_path / "a", **quiet)
+
+    def die(step, m):
+        if step == 25:
+            raise KeyboardInterrupt  # after the switch at 15 and the checkpoint at 20
+
+    with pytest.raises(KeyboardInterrupt):
+        train_and_evaluate(cfg, tmp_path / "b", on_step=die, **quiet)
+    b = train_and_evaluate(cfg, tmp_path / "b", **quiet)
+    for k in ("rmse_m", "nll", "coverage_2sigma", "rmse_weighted_m"):
+        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-5)
+    assert b["maneuver_accuracy"] == a["maneuver_accuracy"]
+    res = json.loads((tmp_path / "a" / "results.json").read_text())
+    for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m"):
+        assert len(res[k]) == 5
+    acc = res["maneuver_accuracy"]
+    assert sum(map(sum, acc["confusion_lateral"])) == res["n_test"] == sum(map(sum, acc["confusion_longitudinal"]))
+    assert 0 < res["minade_m"] <= res["minfde_m"]
+    recs = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert all("train_maneuver_ce" in r for r in recs)
+    assert all("val_lat_accuracy" in r for r in recs if "val_rmse_m" in r)
+
+    from gisnet_jax.data.cache import prepare
+    from gisnet_jax.inference import load_predictor
+
+    pred = load_predictor(tmp_path / "a")
+    bt = small_batch(prepare(synth_dir, tmp_path / "c", log=lambda *a: None)[0], 4, split="test")
+    n = int(bt.nbr_mask.sum())
+    dist = pred.predict(bt.hist[:4], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n], return_distribution=True,
+                        check=False)
+    assert dist["mode_mean"].shape == (4, N_MODES, 25, 2) and dist["mode_prob"].shape == (4, N_MODES)
+    np.testing.assert_allclose(dist["mode_prob"].sum(-1), 1.0, rtol=1e-5)
+    best = dist["mode_prob"].argmax(-1)
+    np.testing.assert_allclose(dist["mean"], dist["mode_mean"][np.arange(4), best], rtol=1e-6)
