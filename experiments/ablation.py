@@ -28,7 +28,8 @@ def main(argv=None):
     p.add_argument("--models", nargs="+", default=list(DEFAULT_VARIANTS), choices=list(VARIANTS), metavar="VARIANT",
                    help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; all: {' '.join(VARIANTS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
-    add_flags(p, groups=("data", "train"), exclude=("seed",))
+    # recipe switches (--dropout, --nbr-dropout, ...) apply to every variant, under its own switches
+    add_flags(p, groups=("data", "ablation", "train"), exclude=("seed",))
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
     part = p.add_mutually_exclusive_group()
     part.add_argument("--shard", type=_shard, metavar="I/N", help="train only every N-th (variant, seed) pair from "

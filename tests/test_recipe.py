@@ -129,7 +129,7 @@ def test_velocity_input_is_the_scaled_finite_difference():
 
 
 @pytest.mark.parametrize("kw", [dict(fuse_norm="layer"), dict(fuse_norm="none"), dict(branch_norm=True),
-                                dict(enc_input="position_velocity")])
+                                dict(enc_input="position_velocity"), dict(gcn_cell_embed=True)])
 def test_recipe_switches_keep_padding_invariance(prepared, kw):
     """Extra neighbour padding changes no real output for the new switches."""
     prep = prepared[0]
@@ -149,3 +149,27 @@ def test_unknown_recipe_values_are_refused():
 
     with pytest.raises(GisnetError, match="valid: constant, cosine"):
         learning_rate(dataclasses.replace(TrainConfig(), schedule="step"), 10)
+
+
+def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_them(prepared):
+    from gisnet_jax.models.gisnet import neighbour_keep
+
+    prep = prepared[0]
+    b = small_batch(prep, 8)
+    n = int(b.nbr_mask.sum())
+    perm = np.r_[np.random.default_rng(0).permutation(n), np.arange(n, len(b.nbr_mask))]
+    shuffled = b._replace(nbr_hist=b.nbr_hist[perm], nbr_cell=b.nbr_cell[perm], nbr_scene=b.nbr_scene[perm],
+                          nbr_mask=b.nbr_mask[perm])
+    padded = small_batch(prep, 8, budget=len(b.nbr_mask) + 40)
+    model = create_model(model_config("gisnet", nbr_dropout=0.5, dropout=0.0, fuse_norm="none"))
+    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    run = lambda x: model.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(7)})
+    np.testing.assert_allclose(run(shuffled), run(b), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(run(padded), run(b), rtol=1e-5, atol=1e-4)
+    # it hides some neighbours in training only; evaluation sees every neighbour
+    plain = create_model(model_config("gisnet", dropout=0.0, fuse_norm="none"))
+    assert np.abs(run(b) - plain.apply(v, b, train=True)).max() > 1e-3
+    np.testing.assert_array_equal(model.apply(v, b), plain.apply(v, b))
+    keep = neighbour_keep(jax.random.PRNGKey(3), small_batch(prep, 64), 0.3)
+    real = np.asarray(small_batch(prep, 64).nbr_mask)
+    assert 0.55 < float(np.asarray(keep)[real].mean()) < 0.85

@@ -50,6 +50,7 @@ class ModelConfig:
     gcn_layers: int = 2
     gcn_width: int = 64
     graph: str = "star"  # "star" (paper) or "full"
+    gcn_cell_embed: bool = False  # the GCN's nodes also carry an embedding of their grid cell (not in the paper)
     decoder: str = "repeat"  # "repeat" or "autoregressive"
     emb_dim: int = 32
     enc_dim: int = 64
@@ -78,6 +79,10 @@ class ModelConfig:
     # CS-LSTM(M): a maneuver head (3 lateral, 2 longitudinal classes) from the fused encoding
     # and a decoder conditioned on the maneuver's one-hot codes; needs the Gaussian head
     maneuvers: bool = False
+    # in training, each neighbour is hidden from the social and graph branches with this
+    # probability (a regulariser: the scene context cannot be memorised as a whole); the draw
+    # depends on the sample and the cell, not on where the batch put the neighbour
+    nbr_dropout: float = 0.0
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -94,6 +99,8 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
         if self.fuse_norm not in FUSE_NORMS:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
+        if not 0.0 <= self.nbr_dropout < 1.0:
+            raise ValueError(f"neighbour dropout {self.nbr_dropout} must be in [0, 1)")
         if self.maneuvers and self.head != "gaussian":
             raise ValueError("maneuvers need the Gaussian head (--head gaussian)")
         if not (self.use_traj or self.social != "none" or self.use_info):
@@ -129,6 +136,9 @@ class TrajectoryModel(nn.Module):
     def __call__(self, batch, train: bool = False) -> Array:
         cfg = self.config
         b = batch.hist.shape[0]
+        if train and cfg.nbr_dropout > 0 and cfg.needs_neighbours:
+            batch = batch._replace(nbr_mask=batch.nbr_mask & neighbour_keep(self.make_rng("dropout"), batch,
+                                                                            cfg.nbr_dropout))
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
         if cfg.needs_neighbours:
@@ -148,8 +158,8 @@ class TrajectoryModel(nn.Module):
             feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
                                                           batch.nbr_mask))
         if cfg.use_info:
-            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, name="gcn")(
-                target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask))
+            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, name="gcn")(
+                target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask, batch.nbr_cell))
         if cfg.branch_norm:
             feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
         x = jnp.concatenate(feats, axis=-1)
@@ -187,6 +197,14 @@ class TrajectoryModel(nn.Module):
         best = jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)
         pred = jnp.take_along_axis(modes, best[:, None, None, None], axis=1)[:, 0]
         return {"pred": pred, "modes": modes, "mode_logp": mode_logp, "lat_logp": lat_logp, "lon_logp": lon_logp}
+
+
+def neighbour_keep(rng, batch, rate: float) -> Array:
+    """[N] True for the neighbours that stay: one uniform draw per (sample, cell), from `rng`."""
+    scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
+    ids = batch.sample_index[scene] * 64 + batch.nbr_cell
+    u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(ids)
+    return u >= rate
 
 
 def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig) -> Array:

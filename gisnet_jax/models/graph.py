@@ -22,7 +22,10 @@ import jax.numpy as jnp
 import flax.linen as nn
 import jraph
 
+from gisnet_jax.models.social import GRID_COLS, GRID_ROWS
+
 Array = jax.Array
+N_CELLS = GRID_ROWS * GRID_COLS
 
 __all__ = ["StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
 
@@ -84,11 +87,18 @@ class GCN(nn.Module):
     layers: int = 2
     width: int = 64
     graph: str = "star"
+    # add a learned embedding of each node's grid cell (the target: one of its own) to its
+    # features, so that the propagation can tell the leader from a follower (not in the paper)
+    cell_embed: bool = False
 
     @nn.compact
     def __call__(self, target_enc: Array, nbr_enc: Array, sample_mask: Array, nbr_scene: Array,
-                 nbr_mask: Array) -> Array:
+                 nbr_mask: Array, nbr_cell: Array | None = None) -> Array:
         b = target_enc.shape[0]
+        if self.cell_embed:
+            emb = nn.Embed(N_CELLS + 1, target_enc.shape[1], name="cell_embed")
+            target_enc = target_enc + emb(jnp.full((b,), N_CELLS, jnp.int32))
+            nbr_enc = nbr_enc + emb(nbr_cell)
         h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
         if self.graph == "star":
             g = star_graph(sample_mask, nbr_scene, nbr_mask)

@@ -41,6 +41,8 @@ class TrainConfig:
     enc_input: str | None = None
     head: str | None = None
     maneuvers: bool | None = None
+    nbr_dropout: float | None = None
+    gcn_cell_embed: bool | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -106,7 +108,7 @@ class TrainConfig:
 
 
 # options added later that leave a run's name as it was at their default
-_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None}
+_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None}
 
 
 def build_model(config: TrainConfig):
@@ -155,6 +157,8 @@ ABLATION_FLAGS = (
     ("--x-info", "use_info", dict(_ON_OFF, help="the GCN branch")),
     ("--gcn-layers", "gcn_layers", dict(type=int, help="number of GCN layers (paper: 2)")),
     ("--gcn-width", "gcn_width", dict(type=int, help="width of the GCN layers (paper: 64)")),
+    ("--gcn-cell-embed", "gcn_cell_embed", dict(_ON_OFF, help="the GCN's nodes also carry a learned embedding of "
+                                                             "their grid cell (not in the paper)")),
     ("--graph", "graph", dict(choices=["star", "full"], help="scene graph: star (paper) or fully connected")),
     ("--decoder", "decoder", dict(choices=["repeat", "autoregressive"], help="decoder input")),
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
@@ -169,6 +173,8 @@ ABLATION_FLAGS = (
                                                                "paper, or also the velocity")),
     ("--head", "head", dict(choices=HEADS, help="output per step: deterministic (x, y), or a bivariate normal "
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
+    ("--nbr-dropout", "nbr_dropout", dict(type=float, help="in training, hide each neighbour from the social and "
+                                                          "graph branches with this probability (default 0)")),
     ("--maneuvers", "maneuvers", dict(_ON_OFF, help="with --head gaussian: CS-LSTM(M)'s maneuver head (3 lateral, 2 "
                                                     "longitudinal classes) and a decoder branch per maneuver")),
 )
