@@ -84,7 +84,9 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     """The default output corrects the CV extrapolation, so even 30 steps of training keep the
     first predicted steps close to CV's on the same test samples. (The paper's summed
     displacements, trained the same way, measured 2.2 m at 0.2 s against CV's 0.28 m here,
-    and after 1,500 steps on the synthetic default 0.50 m against 0.24 m.)"""
+    and after 1,500 steps on the synthetic default 0.50 m against 0.24 m. The barely trained
+    neighbour branches still add noise: 0.33 m against 0.28 m at 0.2 s with the leak-free
+    neighbour rule, whose test scenes hold more neighbours than the reference rule's.)"""
     wd, res = run_a
     from gisnet_jax.evaluate import evaluate_split, make_eval_step, rmse_from_predictions
     from gisnet_jax.models import create_model
@@ -96,7 +98,7 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
                              batch_spec(prep, 256))["rmse_m_per_step"]
     ours = np.asarray(res["rmse_m_per_step"])
     np.testing.assert_allclose(ours, rmse_from_predictions(d["pred"], d["fut"], d["mask"]), atol=1e-4)
-    assert ours[0] <= 1.15 * cv_rmse[0] and np.all(ours[:5] <= 2.0 * cv_rmse[:5]), (ours[:5], cv_rmse[:5])
+    assert ours[0] <= 1.3 * cv_rmse[0] and np.all(ours[:5] <= 2.0 * cv_rmse[:5]), (ours[:5], cv_rmse[:5])
     assert np.all(np.diff(ours[:5]) > 0), ours[:5]  # the error rises with the horizon
 
 
@@ -251,7 +253,8 @@ def test_help_documents_every_flag():
     for flag in ("--data-dir", "--workdir", "--model", "--max-steps", "--epochs", "--batch-size", "--lr", "--seed",
                  "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
                  "--decoder", "--schedule", "--warmup-steps", "--weight-decay", "--ema", "--output", "--fuse-norm",
-                 "--branch-norm", "--enc-input", "--eval-batches"):
+                 "--branch-norm", "--enc-input", "--eval-batches", "--neighbours", "--nbr-dropout", "--gcn-cell-embed",
+                 "--head", "--maneuvers", "--mse-steps"):
         assert flag in r.stdout, flag
 
 
