@@ -149,3 +149,10 @@ def test_maneuver_run_resumes_exactly_and_reports(synth_dir, tmp_path):
     np.testing.assert_allclose(dist["mode_prob"].sum(-1), 1.0, rtol=1e-5)
     best = dist["mode_prob"].argmax(-1)
     np.testing.assert_allclose(dist["mean"], dist["mode_mean"][np.arange(4), best], rtol=1e-6)
+
+    from gisnet_jax.plots import plot_workdir
+
+    written = plot_workdir(tmp_path / "a", log=lambda *a: None)
+    assert sorted(p.name for p in written) == ["learning_curves.png", "rmse_vs_horizon.png", "trajectories.png",
+                                               "uncertainty.png"]
+    assert all(p.stat().st_size > 10_000 for p in written)
