@@ -109,18 +109,20 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
         run = Run(config, model, tx, prep, spec, eval_spec, train_idx, val_sub, total, store,
                   workdir / "metrics.jsonl", log, mesh, primary)
         meta = {"best_step": None}
+        trained = 0
         if is_trainable(mcfg):
             state, meta = _resume(run, replicate(state, mesh), mode)
             state, meta = train_loop(run, state, meta, progress, on_step)
+            trained = int(local_copy(state.step))  # before the best checkpoint replaces the state
             if meta["best_step"] is not None:
                 state = store.restore_best(state, meta["best_step"])
     if not primary:  # process 0 scores the test split and writes the results
         _barrier("results")
-        return {"process": jax.process_index(), "train_steps": int(local_copy(state.step))}
+        return {"process": jax.process_index(), "train_steps": trained}
     res = evaluate_split(make_eval_step(model), local_copy(eval_variables(state)), prep, test_idx, eval_spec,
                          collect=True, progress=progress, desc="test")
     results = result_record(config, config, "test", res, data_desc)
-    results.update(train_steps=int(local_copy(state.step)), best_step=meta["best_step"],
+    results.update(train_steps=trained, best_step=meta["best_step"],
                    seconds=round(time.perf_counter() - t_start, 1))
     _write_results(workdir, res, results, data_desc)
     _barrier("results")
