@@ -1,6 +1,6 @@
 """Maneuver-conditioned modes (CS-LSTM(M) style): the one-hot changes only its own branch,
-padding changes nothing, the metrics are the ones they claim to be, and a run resumes
-exactly across the switch from MSE to NLL."""
+padding changes nothing, the metrics are the ones they claim to be, and a run reports,
+predicts and plots them."""
 
 import json
 
@@ -111,22 +111,12 @@ def test_labels_in_batches_are_the_protocols(prepared):
     np.testing.assert_array_equal(b.maneuver[k] // 3, prep.s_lon[idx] - 1)
 
 
-def test_maneuver_run_resumes_exactly_and_reports(synth_dir, tmp_path):
+def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
+    """(Resume across the switch from MSE to NLL is tests/test_gaussian.py's; the maneuver
+    heads add parameters, not loop state.)"""
     cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", maneuvers=True, mse_steps=15, batch_size=16,
                       max_steps=30, eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
-    quiet = dict(log=lambda *a: None, progress=False)
-    a = train_and_evaluate(cfg, tmp_path / "a", **quiet)
-
-    def die(step, m):
-        if step == 25:
-            raise KeyboardInterrupt  # after the switch at 15 and the checkpoint at 20
-
-    with pytest.raises(KeyboardInterrupt):
-        train_and_evaluate(cfg, tmp_path / "b", on_step=die, **quiet)
-    b = train_and_evaluate(cfg, tmp_path / "b", **quiet)
-    for k in ("rmse_m", "nll", "coverage_2sigma", "rmse_weighted_m"):
-        np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-5)
-    assert b["maneuver_accuracy"] == a["maneuver_accuracy"]
+    train_and_evaluate(cfg, tmp_path / "a", log=lambda *a: None, progress=False)
     res = json.loads((tmp_path / "a" / "results.json").read_text())
     for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m"):
         assert len(res[k]) == 5
