@@ -52,3 +52,17 @@ def small_batch(prep, n=8, budget=None, split="train", offset=0, moving=False):
     idx = np.concatenate([idx[counts > 0], idx[counts == 0]])[offset:offset + n]
     budget = budget or int(max(prep.nbr_counts()[idx].sum(), 1)) + 5
     return make_batch(prep, idx, BatchSpec(n, budget))
+
+
+def predicted_distribution(workdir, synth_dir, cache_dir, n_scenes=4):
+    """(predictor, test batch, its neighbour count, predict(..., return_distribution=True)) of
+    a trained workdir with a Gaussian head, on `n_scenes` test scenes of the synthetic data."""
+    from gisnet_jax.data.cache import prepare
+    from gisnet_jax.inference import load_predictor
+
+    pred = load_predictor(workdir)
+    bt = small_batch(prepare(synth_dir, cache_dir, log=lambda *a: None)[0], n_scenes, split="test")
+    n = int(bt.nbr_mask.sum())
+    dist = pred.predict(bt.hist[:n_scenes], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n],
+                        return_distribution=True, check=False)
+    return pred, bt, n, dist

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import small_batch
+from conftest import predicted_distribution, small_batch
 from gisnet_jax.evaluate import gaussian_terms, nll_ft_to_m
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.training import TrainConfig, train_and_evaluate
@@ -94,14 +94,7 @@ def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
     assert [r["phase"] for r in recs if r["step"] in (10, 20, 30)] == ["mse", "nll", "nll"]
     assert all("val_nll_m" in r for r in recs if "val_rmse_m" in r)
 
-    from gisnet_jax.data.cache import prepare
-    from gisnet_jax.inference import load_predictor
-
-    pred = load_predictor(tmp_path / "a")
-    bt = small_batch(prepare(synth_dir, tmp_path / "c", log=lambda *a: None)[0], 4, split="test")
-    n = int(bt.nbr_mask.sum())
-    dist = pred.predict(bt.hist[:4], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n], return_distribution=True,
-                        check=False)
+    pred, bt, n, dist = predicted_distribution(tmp_path / "a", synth_dir, tmp_path / "c")
     assert dist["mean"].shape == (4, 25, 2) and dist["sigma"].shape == (4, 25, 2) and dist["rho"].shape == (4, 25)
     m = pred.predict(bt.hist[:4] * 0.3048, bt.nbr_hist[:n] * 0.3048, bt.nbr_cell[:n], bt.nbr_scene[:n], units="m",
                      check=False, return_distribution=True)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import small_batch
+from conftest import predicted_distribution, small_batch
 from gisnet_jax.evaluate import make_eval_step, maneuver_accuracy
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.models.gisnet import N_MODES
@@ -127,14 +127,7 @@ def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
     assert all("train_maneuver_ce" in r for r in recs)
     assert all("val_lat_accuracy" in r for r in recs if "val_rmse_m" in r)
 
-    from gisnet_jax.data.cache import prepare
-    from gisnet_jax.inference import load_predictor
-
-    pred = load_predictor(tmp_path / "a")
-    bt = small_batch(prepare(synth_dir, tmp_path / "c", log=lambda *a: None)[0], 4, split="test")
-    n = int(bt.nbr_mask.sum())
-    dist = pred.predict(bt.hist[:4], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n], return_distribution=True,
-                        check=False)
+    _, _, _, dist = predicted_distribution(tmp_path / "a", synth_dir, tmp_path / "c")
     assert dist["mode_mean"].shape == (4, N_MODES, 25, 2) and dist["mode_prob"].shape == (4, N_MODES)
     np.testing.assert_allclose(dist["mode_prob"].sum(-1), 1.0, rtol=1e-5)
     best = dist["mode_prob"].argmax(-1)
