@@ -13,7 +13,7 @@ import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, iterate_batches
 from gisnet_jax.data.protocol import Prepared
-from gisnet_jax.models.gisnet import N_LAT, N_LON
+from gisnet_jax.models.gisnet import N_LAT, N_LON, maneuver_classes
 
 __all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
            "nll_ft_to_m", "make_eval_step", "evaluate_split", "maneuver_accuracy", "rmse_table_md"]
@@ -101,7 +101,7 @@ def make_eval_step(model):
             p = jnp.exp(out["mode_logp"])[:, :, None, None]
             sums["sq_weighted"] = per_step(jnp.sum((jnp.sum(p * modes[..., :2], 1) - batch.fut) ** 2, -1))
             real = batch.sample_mask.astype(jnp.int32)
-            for name, k, true in (("lat", N_LAT, batch.maneuver % N_LAT), ("lon", N_LON, batch.maneuver // N_LAT)):
+            for name, k, true in zip(("lat", "lon"), (N_LAT, N_LON), maneuver_classes(batch.maneuver)):
                 guess = jnp.argmax(out[f"{name}_logp"], -1)
                 sums[f"confusion_{name}"] = jnp.zeros((k, k), jnp.int32).at[true, guess].add(real)
         return pred, sums

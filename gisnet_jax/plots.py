@@ -161,6 +161,7 @@ def _uncertainty_figure(plt, prep, chosen, d, dist, path):
 
     from gisnet_jax.data.batching import HIST_OFFSETS
     from gisnet_jax.evaluate import LAT_CLASSES, LON_CLASSES
+    from gisnet_jax.models.gisnet import maneuver_classes
 
     sec = np.arange(4, 25, 5)
     fig, axes = plt.subplots(len(chosen), 1, figsize=(8, 2.4 * len(chosen) + 0.9), squeeze=False,
@@ -188,7 +189,8 @@ def _uncertainty_figure(plt, prep, chosen, d, dist, path):
                 ax.plot(path_m[:, 1], path_m[:, 0], "-", color="tab:purple", lw=0.5 + 4.0 * p[mode],
                         alpha=0.35 + 0.65 * p[mode], zorder=2)
             best = int(np.argmax(p))
-            title = f"; most likely: {LAT_CLASSES[best % 3]}, {LON_CLASSES[best // 3]} ({p[best]:.0%})"
+            lat, lon = maneuver_classes(best)
+            title = f"; most likely: {LAT_CLASSES[lat]}, {LON_CLASSES[lon]} ({p[best]:.0%})"
         ax.plot(prep.y[hr] - ry, prep.x[hr] - rx, "k--", lw=1.6)
         ax.plot(d["fut"][k][m, 1], d["fut"][k][m, 0], "r-", lw=1.8, zorder=3)
         ms = sec[m[sec]]

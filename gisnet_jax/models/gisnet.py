@@ -26,7 +26,7 @@ from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention, so
 
 Array = jax.Array
 
-__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "mode_codes"]
+__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
@@ -111,11 +111,15 @@ class ModelConfig:
         return self.social != "none" or self.use_info
 
 
+def maneuver_classes(mode):
+    """(lateral class, longitudinal class) of maneuver or mode indices m = N_LAT * lon + lat."""
+    return mode % N_LAT, mode // N_LAT
+
+
 def mode_codes(dtype=jnp.float32) -> Array:
     """The decoder's conditioning codes [6, 5] of the six modes: lateral then longitudinal one-hot."""
-    m = jnp.arange(N_MODES)
-    return jnp.concatenate([jax.nn.one_hot(m % N_LAT, N_LAT, dtype=dtype), jax.nn.one_hot(m // N_LAT, N_LON, dtype=dtype)],
-                           axis=-1)
+    lat, lon = maneuver_classes(jnp.arange(N_MODES))
+    return jnp.concatenate([jax.nn.one_hot(lat, N_LAT, dtype=dtype), jax.nn.one_hot(lon, N_LON, dtype=dtype)], axis=-1)
 
 
 class TrajectoryModel(nn.Module):

@@ -17,7 +17,7 @@ import optax
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.data.protocol import T_FUT
 from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
-from gisnet_jax.models.gisnet import N_LAT
+from gisnet_jax.models.gisnet import maneuver_classes
 from gisnet_jax.training.config import TrainConfig
 
 __all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step",
@@ -61,7 +61,7 @@ def masked_mse(pred, batch):
 
 def maneuver_cross_entropy(out: dict, batch):
     """(summed cross-entropy of the lateral and the longitudinal class, number of real scenes)."""
-    lat, lon = batch.maneuver % N_LAT, batch.maneuver // N_LAT
+    lat, lon = maneuver_classes(batch.maneuver)
     ce = -(jnp.take_along_axis(out["lat_logp"], lat[:, None], -1)[:, 0]
            + jnp.take_along_axis(out["lon_logp"], lon[:, None], -1)[:, 0])
     real = batch.sample_mask
