@@ -173,3 +173,50 @@ def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_the
     keep = neighbour_keep(jax.random.PRNGKey(3), small_batch(prep, 64), 0.3)
     real = np.asarray(small_batch(prep, 64).nbr_mask)
     assert 0.55 < float(np.asarray(keep)[real].mean()) < 0.85
+
+
+def _mirrored_by_hand(b):
+    """The batch's scenes mirrored in numpy: x negated, grid columns swapped, left <-> right."""
+    neg = lambda a: np.asarray(a) * np.array([-1.0, 1.0], np.float32)
+    cell = np.asarray(b.nbr_cell)
+    lat, lon = np.asarray(b.maneuver) % 3, np.asarray(b.maneuver) // 3
+    return b._replace(hist=neg(b.hist), fut=neg(b.fut), nbr_hist=neg(b.nbr_hist),
+                      nbr_cell=((2 - cell // 13) * 13 + cell % 13).astype(cell.dtype),
+                      maneuver=(3 * lon + np.array([0, 2, 1])[lat]).astype(np.asarray(b.maneuver).dtype))
+
+
+@pytest.mark.parametrize("maneuvers", [False, True])
+def test_mirror_augmentation_predicts_each_scene_or_its_mirror_image_mirrored_back(prepared, maneuvers):
+    """With `augment="mirror"` a training-mode prediction is, scene by scene, either the plain
+    model's prediction or the plain model's prediction of the hand-mirrored scene, mirrored
+    back (lateral mean and correlation negated, left and right lane-change probabilities
+    swapped); both occur. Evaluation is untouched, and the draw follows the sample, not its slot."""
+    from gisnet_jax.models.gisnet import mirror_batch
+
+    b = small_batch(prepared[0], 16)
+    kw = dict(dropout=0.0, fuse_norm="none", head="gaussian", maneuvers=maneuvers)
+    aug = create_model(model_config("gisnet", augment="mirror", **kw))
+    plain = create_model(model_config("gisnet", **kw))
+    v = plain.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    rngs = {"dropout": jax.random.PRNGKey(7)}
+    get = lambda out: (out["pred"], out["lat_logp"]) if maneuvers else (out, None)
+    (p_aug, l_aug) = get(aug.apply(v, b, train=True, rngs=rngs))
+    (p_a, l_a) = get(plain.apply(v, b, train=True, rngs=rngs))
+    (p_m, l_m) = get(plain.apply(v, _mirrored_by_hand(b), train=True, rngs=rngs))
+    p_b = np.asarray(p_m) * np.array([-1.0, 1.0, 1.0, 1.0, -1.0], np.float32)
+    same_a = np.all(np.isclose(p_aug, p_a, rtol=1e-4, atol=1e-3), axis=(1, 2))
+    same_b = np.all(np.isclose(p_aug, p_b, rtol=1e-4, atol=1e-3), axis=(1, 2))
+    assert np.all(same_a | same_b) and same_a.sum() >= 2 and same_b.sum() >= 2, (same_a, same_b)
+    assert not np.any(same_a & same_b)  # the model itself is not mirror-symmetric, so the check can tell
+    if maneuvers:
+        np.testing.assert_allclose(np.asarray(l_aug)[same_b], np.asarray(l_m)[same_b][:, [0, 2, 1]], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(l_aug)[same_a], np.asarray(l_a)[same_a], atol=1e-5)
+    # the same draw wherever the neighbours sit; evaluation sees the scene as it is
+    padded = small_batch(prepared[0], 16, budget=len(b.nbr_mask) + 40)
+    np.testing.assert_allclose(get(aug.apply(v, padded, train=True, rngs=rngs))[0], p_aug, rtol=1e-5, atol=1e-4)
+    ev = lambda m: get(m.apply(v, b))[0]
+    np.testing.assert_array_equal(ev(aug), ev(plain))
+    flip = jnp.arange(16) % 3 == 0
+    twice = mirror_batch(mirror_batch(b, flip), flip)
+    for name in ("hist", "fut", "nbr_hist", "nbr_cell", "maneuver"):
+        np.testing.assert_array_equal(getattr(twice, name), getattr(b, name), err_msg=name)

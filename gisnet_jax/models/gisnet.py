@@ -22,17 +22,19 @@ from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
 from gisnet_jax.models.graph import GCN
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
-from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention, social_grid
+from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial, NonLocalAttention, social_grid
 
 Array = jax.Array
 
-__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes"]
+__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
+           "mirror_batch", "mirror_output"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
 ENC_INPUTS = ("position", "position_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
+AUGMENTS = ("none", "mirror")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
 N_LAT, N_LON = 3, 2
@@ -83,6 +85,10 @@ class ModelConfig:
     # probability (a regulariser: the scene context cannot be memorised as a whole); the draw
     # depends on the sample and the cell, not on where the batch put the neighbour
     nbr_dropout: float = 0.0
+    # "mirror": in training, each scene is seen as its mirror image (lateral axis and grid
+    # columns flipped, left and right lane changes swapped) with probability 1/2, and the
+    # prediction is mirrored back, so the loss is unchanged; not in the paper. "none": off
+    augment: str = "none"
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -99,6 +105,8 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
         if self.fuse_norm not in FUSE_NORMS:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
+        if self.augment not in AUGMENTS:
+            raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
         if not 0.0 <= self.nbr_dropout < 1.0:
             raise ValueError(f"neighbour dropout {self.nbr_dropout} must be in [0, 1)")
         if self.maneuvers and self.head != "gaussian":
@@ -143,6 +151,10 @@ class TrajectoryModel(nn.Module):
         if train and cfg.nbr_dropout > 0 and cfg.needs_neighbours:
             batch = batch._replace(nbr_mask=batch.nbr_mask & neighbour_keep(self.make_rng("dropout"), batch,
                                                                             cfg.nbr_dropout))
+        flip = None
+        if train and cfg.augment == "mirror":
+            flip = mirror_draw(self.make_rng("dropout"), batch)
+            batch = mirror_batch(batch, flip)
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
         if cfg.needs_neighbours:
@@ -186,12 +198,15 @@ class TrajectoryModel(nn.Module):
         cv = ConstantVelocityKF(steps=25)(batch) if cfg.output == "cv_residual" else None
         future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
         if not cfg.maneuvers:
-            return future(decoder(x), cv)
+            return mirror_output(future(decoder(x), cv), flip)
         lat_logp = jax.nn.log_softmax(nn.Dense(N_LAT, name="lat_head")(x))
         lon_logp = jax.nn.log_softmax(nn.Dense(N_LON, name="lon_head")(x))
         codes = mode_codes(x.dtype)
         if train:  # the labelled maneuver's branch only, as CS-LSTM trains
             pred = future(decoder(x, codes[batch.maneuver]), cv)
+            if flip is not None:  # back to the scene as it was: left and right lane changes swap back
+                pred, lat_logp = mirror_output(pred, flip), jnp.where(flip[:, None], lat_logp[:, _MIRROR_LAT],
+                                                                          lat_logp)
             return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp}
         # every branch: the six modes stacked along the batch axis, mode-major
         rep = lambda a: None if a is None else jnp.tile(a, (N_MODES,) + (1,) * (a.ndim - 1))
@@ -209,6 +224,46 @@ def neighbour_keep(rng, batch, rate: float) -> Array:
     ids = batch.sample_index[scene] * 64 + batch.nbr_cell
     u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(ids)
     return u >= rate
+
+
+# the lateral classes keep, left, right as seen in the mirror
+_MIRROR_LAT = [0, 2, 1]
+
+
+def mirror_draw(rng, batch) -> Array:
+    """[B] True for the scenes that are mirrored: one draw per sample index, so that the
+    choice does not depend on where the batch put the scene (or on the device layout)."""
+    u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(batch.sample_index)
+    return u < 0.5
+
+
+def mirror_batch(batch, flip: Array):
+    """The batch with the scenes where `flip` [B] is set mirrored across the target's lane:
+    lateral positions negated, grid columns swapped (left lane <-> right lane), and the
+    maneuver label's left and right lane changes swapped. Mirroring twice is the identity."""
+    nbr_flip = jnp.concatenate([flip, jnp.zeros((1,), bool)])[jnp.clip(batch.nbr_scene, 0, flip.shape[0])]
+    col, row = batch.nbr_cell // GRID_ROWS, batch.nbr_cell % GRID_ROWS
+    cell = jnp.where(nbr_flip, (GRID_COLS - 1 - col) * GRID_ROWS + row, batch.nbr_cell).astype(batch.nbr_cell.dtype)
+    lat, lon = maneuver_classes(batch.maneuver)
+    maneuver = jnp.where(flip, N_LAT * lon + jnp.where(lat == 0, 0, 3 - lat), batch.maneuver).astype(batch.maneuver.dtype)
+    return batch._replace(hist=_neg_lateral(batch.hist, flip), fut=_neg_lateral(batch.fut, flip),
+                          nbr_hist=_neg_lateral(batch.nbr_hist, nbr_flip),
+                          nbr_cell=cell, maneuver=maneuver)
+
+
+def _neg_lateral(a: Array, flip: Array) -> Array:
+    """a [R, T, 2] with the lateral coordinate negated in the rows where flip [R] is set."""
+    return jnp.asarray(a).at[..., 0].multiply(jnp.where(flip, -1.0, 1.0).astype(a.dtype)[:, None])
+
+
+def mirror_output(out: Array, flip: Array | None) -> Array:
+    """A prediction [B, 25, 2 or 5] of mirrored scenes mirrored back: the lateral mean and,
+    with the Gaussian head, the correlation change sign."""
+    if flip is None:
+        return out
+    sign = jnp.where(flip, -1.0, 1.0).astype(out.dtype)[:, None]
+    out = out.at[..., 0].multiply(sign)
+    return out.at[..., 4].multiply(sign) if out.shape[-1] == 5 else out
 
 
 def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig) -> Array:

@@ -14,7 +14,7 @@ import json
 from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import ENC_INPUTS, FUSE_NORMS, HEADS, OUTPUT_KINDS, SOCIAL_KINDS
+from gisnet_jax.models.gisnet import AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, OUTPUT_KINDS, SOCIAL_KINDS
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -43,6 +43,7 @@ class TrainConfig:
     maneuvers: bool | None = None
     nbr_dropout: float | None = None
     gcn_cell_embed: bool | None = None
+    augment: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -108,7 +109,8 @@ class TrainConfig:
 
 
 # options added later that leave a run's name as it was at their default
-_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None}
+_NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
+            "augment": None}
 
 
 def build_model(config: TrainConfig):
@@ -175,6 +177,8 @@ ABLATION_FLAGS = (
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
     ("--nbr-dropout", "nbr_dropout", dict(type=float, help="in training, hide each neighbour from the social and "
                                                           "graph branches with this probability (default 0)")),
+    ("--augment", "augment", dict(choices=AUGMENTS, help="in training, mirror each scene across the target's lane "
+                                                         "with probability 1/2 (not in the paper; default none)")),
     ("--maneuvers", "maneuvers", dict(_ON_OFF, help="with --head gaussian: CS-LSTM(M)'s maneuver head (3 lateral, 2 "
                                                     "longitudinal classes) and a decoder branch per maneuver")),
 )
