@@ -274,11 +274,24 @@ def test_plots_of_a_run(run_a, monkeypatch):
 
 
 def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
-    from gisnet_jax.ablation import run_ablation
+    """The sweep in two parts (as two jobs of an array would run it), merged; then the
+    unsharded sweep over the same folder reuses every finished run and writes the same tables."""
+    from gisnet_jax.ablation import merge_ablation, run_ablation
+    from gisnet_jax.errors import GisnetError
 
     base = tiny(synth_dir, max_steps=10, eval_every=10)
-    res = run_ablation(base, tmp_path, ["cv", "gisnet-no_info"], seeds=(0, 1), log=lambda *a: None,
-                       progress=False)
+    sweep = dict(variants=["cv", "gisnet-no_info"], seeds=(0, 1))
+    assert run_ablation(base, tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(0, 2)) is None
+    with pytest.raises(GisnetError, match="no finished run for cv-seed1, gisnet-no_info-seed1"):
+        merge_ablation(base, tmp_path, **sweep)
+    run_ablation(base, tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(1, 2))
+    merged = merge_ablation(base, tmp_path, **sweep)
+    merged_json = json.loads((tmp_path / "ablation.json").read_text())
+    logs = []
+    res = run_ablation(base, tmp_path, **sweep, log=logs.append, progress=False)
+    assert sum("reusing" in str(m) for m in logs) == 4, logs  # nothing trained again
+    assert json.loads((tmp_path / "ablation.json").read_text()) == merged_json
+    assert merged == res
     v = res["variants"]
     assert set(v) == {"cv", "gisnet-no_info"}
     for s in v.values():
@@ -289,21 +302,9 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
                                atol=0.02)
     assert v["cv"]["improvement_vs_cv_pct"] == [0.0] * 5
     np.testing.assert_allclose(np.mean(v["gisnet-no_info"]["rmse_m_per_seed"], 0), ours, atol=1e-4)
+    assert np.std(v["gisnet-no_info"]["rmse_m_per_seed"], 0).max() > 0  # two seeds, two trained models
     md = (tmp_path / "ablation.md").read_text()
-    assert "| gisnet-no_info |" in md and "±" in md and json.loads((tmp_path / "ablation.json").read_text())
-
-    # the same sweep in two parts (as two jobs of an array would run it), then merged
-    from gisnet_jax.ablation import merge_ablation
-    from gisnet_jax.errors import GisnetError
-
-    parts = tmp_path / "parts"
-    sweep = dict(variants=["cv", "gisnet-no_info"], seeds=(0, 1))
-    assert run_ablation(base, parts, **sweep, log=lambda *a: None, progress=False, shard=(0, 2)) is None
-    with pytest.raises(GisnetError, match="no finished run for cv-seed1, gisnet-no_info-seed1"):
-        merge_ablation(base, parts, **sweep)
-    run_ablation(base, parts, **sweep, log=lambda *a: None, progress=False, shard=(1, 2))
-    merge_ablation(base, parts, **sweep)
-    assert json.loads((parts / "ablation.json").read_text()) == json.loads((tmp_path / "ablation.json").read_text())
+    assert "| gisnet-no_info |" in md and "±" in md
     from experiments.ablation import _shard
 
     assert _shard("1/2") == (1, 2)
@@ -322,7 +323,7 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
 
     wd = tmp_path / "run"
     args = ["--data-dir", str(synth_dir), "--workdir", str(wd), "--batch-size", "16", "--max-steps", "400",
-            "--eval-every", "20", "--eval-batches", "1", "--no-progress"]
+            "--eval-every", "100", "--eval-batches", "1", "--no-progress"]
     # 1. during the first compile: the model line is printed right before the train step compiles
     p = _start_cli(args)
     line = ""
