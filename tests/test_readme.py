@@ -75,6 +75,7 @@ def _start(cmd, synth_dir, tmp_path):
     subst = {"~/ngsim/cache": str(tmp_path / "cache"), "~/ngsim": str(synth_dir), "../shared/ngsim": str(synth_dir),
              "CACHE_DIR": str(tmp_path / "cache2"), "N": "1",
              "DIR": str(tmp_path / "synthetic") if script == "make_synthetic" else str(synth_dir)}
+    subst["runs/synthetic-6"] = subst["DIR"]  # the NGSIM-scale synthetic data of README's Results
     argv = [subst.get(a, a) for a in argv]
     if script == "ablation":  # every variant named exists; one of them is trained
         names = list(itertools.takewhile(lambda a: not a.startswith("--"), argv[argv.index("--models") + 1:]))
