@@ -221,9 +221,12 @@ class TrajectoryModel(nn.Module):
 def neighbour_keep(rng, batch, rate: float) -> Array:
     """[N] True for the neighbours that stay: one uniform draw per (sample, cell), from `rng`."""
     scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
-    ids = batch.sample_index[scene] * 64 + batch.nbr_cell
-    u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(ids)
-    return u >= rate
+    return _uniform_per_id(rng, batch.sample_index[scene] * 64 + batch.nbr_cell) >= rate
+
+
+def _uniform_per_id(rng, ids: Array) -> Array:
+    """One uniform draw per id, the same for the same id wherever it sits in the batch."""
+    return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(ids)
 
 
 # the lateral classes keep, left, right as seen in the mirror
@@ -233,8 +236,7 @@ _MIRROR_LAT = [0, 2, 1]
 def mirror_draw(rng, batch) -> Array:
     """[B] True for the scenes that are mirrored: one draw per sample index, so that the
     choice does not depend on where the batch put the scene (or on the device layout)."""
-    u = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(batch.sample_index)
-    return u < 0.5
+    return _uniform_per_id(rng, batch.sample_index) < 0.5
 
 
 def mirror_batch(batch, flip: Array):
@@ -245,7 +247,8 @@ def mirror_batch(batch, flip: Array):
     col, row = batch.nbr_cell // GRID_ROWS, batch.nbr_cell % GRID_ROWS
     cell = jnp.where(nbr_flip, (GRID_COLS - 1 - col) * GRID_ROWS + row, batch.nbr_cell).astype(batch.nbr_cell.dtype)
     lat, lon = maneuver_classes(batch.maneuver)
-    maneuver = jnp.where(flip, N_LAT * lon + jnp.where(lat == 0, 0, 3 - lat), batch.maneuver).astype(batch.maneuver.dtype)
+    mirrored = N_LAT * lon + jnp.asarray(_MIRROR_LAT)[lat]
+    maneuver = jnp.where(flip, mirrored, batch.maneuver).astype(batch.maneuver.dtype)
     return batch._replace(hist=_neg_lateral(batch.hist, flip), fut=_neg_lateral(batch.fut, flip),
                           nbr_hist=_neg_lateral(batch.nbr_hist, nbr_flip),
                           nbr_cell=cell, maneuver=maneuver)
