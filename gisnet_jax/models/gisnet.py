@@ -255,7 +255,7 @@ def mirror_batch(batch, flip: Array):
 
 
 def _neg_lateral(a: Array, flip: Array) -> Array:
-    """a [R, T, 2] with the lateral coordinate negated in the rows where flip [R] is set."""
+    """a [R, T, C] with the lateral coordinate (channel 0) negated in the rows where flip [R] is set."""
     return jnp.asarray(a).at[..., 0].multiply(jnp.where(flip, -1.0, 1.0).astype(a.dtype)[:, None])
 
 
@@ -264,9 +264,8 @@ def mirror_output(out: Array, flip: Array | None) -> Array:
     with the Gaussian head, the correlation change sign."""
     if flip is None:
         return out
-    sign = jnp.where(flip, -1.0, 1.0).astype(out.dtype)[:, None]
-    out = out.at[..., 0].multiply(sign)
-    return out.at[..., 4].multiply(sign) if out.shape[-1] == 5 else out
+    out = _neg_lateral(out, flip)
+    return out.at[..., 4].multiply(jnp.where(flip, -1.0, 1.0).astype(out.dtype)[:, None]) if out.shape[-1] == 5 else out
 
 
 def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig) -> Array:
