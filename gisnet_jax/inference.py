@@ -16,10 +16,12 @@ compiles only when it opens a new bucket.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gisnet_jax.data.batching import Batch
@@ -45,9 +47,13 @@ def _bucket(n: int, buckets) -> int:
 
 
 def _nbr_bucket(n: int) -> int:
-    """Neighbour slots: the next power of two, at least 8 (one scene with 12 neighbours runs
-    with 16 slots, not 40: 15% faster here)."""
-    return max(8, 1 << int(np.ceil(np.log2(max(n, 1)))))
+    """Neighbour slots: at least 8, then four sizes per doubling (8, 10, 12, 14, 16, 20, ...),
+    so padding costs at most a quarter more work (a power of two padded the 12,288
+    neighbours of 1,024 scenes to 16,384) while few shapes compile."""
+    if n <= 8:
+        return 8
+    step = 1 << (int(np.ceil(np.log2(n))) - 3)  # an eighth of the next power of two
+    return int(np.ceil(n / step) * step)
 
 
 class Predictor:
@@ -57,7 +63,7 @@ class Predictor:
         self.model, self.model_config = model, model_config
         self.device = jax.devices("cpu")[0]
         self.variables = jax.device_put(variables, self.device)
-        self._fn = jax.jit(lambda v, b: model.apply(v, b, train=False))
+        self._fn = jax.jit(functools.partial(_apply, model))
         self.compiled_shapes: set = set()
 
     # -- validation ---------------------------------------------------------------------
@@ -127,20 +133,18 @@ class Predictor:
         hist, nbr_hist, nbr_cell, nbr_scene = self._validate(hist, nbr_hist, nbr_cell, nbr_scene, scale, check)
         b, n = len(hist), len(nbr_hist)
         B, N = _bucket(b, SCENE_BUCKETS), _nbr_bucket(n)
-        batch = Batch(
-            hist=np.pad(hist, ((0, B - b), (0, 0), (0, 0))),
-            fut=np.zeros((B, T_FUT, 2), np.float32),
-            fut_mask=np.zeros((B, T_FUT), bool),
-            sample_mask=np.arange(B) < b,
-            nbr_hist=np.pad(nbr_hist, ((0, N - n), (0, 0), (0, 0))),
-            nbr_cell=np.pad(nbr_cell, (0, N - n)),
-            nbr_scene=np.concatenate([nbr_scene, np.full(N - n, B, np.int32)]),
-            nbr_mask=np.arange(N) < n,
-            sample_index=np.zeros(B, np.int32),
-            maneuver=np.zeros(B, np.int32),
-        )
+        # padded host arrays go straight into the jitted call: an explicit device_put of the
+        # batch cost more than the whole rest of this function (about 0.2 ms for one scene)
+        hist_p = np.zeros((B, T_HIST, 2), np.float32)
+        hist_p[:b] = hist
+        nbr_p = np.zeros((N, T_HIST, 2), np.float32)
+        nbr_p[:n] = nbr_hist
+        cell_p = np.zeros(N, np.int32)
+        cell_p[:n] = nbr_cell
+        scene_p = np.zeros(N, np.int32)
+        scene_p[:n] = nbr_scene
         self.compiled_shapes.add((B, N))
-        raw = self._fn(self.variables, jax.device_put(batch, self.device))
+        raw = self._fn(self.variables, hist_p, nbr_p, cell_p, scene_p, np.array([b, n], np.int32))
         out = np.asarray(raw["pred"] if isinstance(raw, dict) else raw)[:b]
         mean = out[..., :2] / np.float32(scale)
         if not return_distribution:
@@ -159,6 +163,18 @@ class Predictor:
         if hist.shape != (T_HIST, 2):
             raise PredictorInputError(f"hist: shape {hist.shape}, expected [{T_HIST}, 2]")
         return self.predict(hist[None], nbr_hist, nbr_cell, None, units=units, check=check)[0]
+
+
+def _apply(model, variables, hist, nbr_hist, nbr_cell, nbr_scene, counts):
+    """The model on padded inputs: `counts` = (scenes, neighbours) in use. Few arguments, so
+    the call costs little; the rest of the batch is built inside the compiled function."""
+    B, N = hist.shape[0], nbr_hist.shape[0]
+    nbr_mask = jnp.arange(N) < counts[1]
+    batch = Batch(hist=hist, fut=jnp.zeros((B, T_FUT, 2), hist.dtype), fut_mask=jnp.zeros((B, T_FUT), bool),
+                  sample_mask=jnp.arange(B) < counts[0], nbr_hist=nbr_hist, nbr_cell=nbr_cell,
+                  nbr_scene=jnp.where(nbr_mask, nbr_scene, B), nbr_mask=nbr_mask,
+                  sample_index=jnp.zeros(B, jnp.int32), maneuver=jnp.zeros(B, jnp.int32))
+    return model.apply(variables, batch, train=False)
 
 
 UNITS = {"ft": 1.0, "m": 1.0 / FT_TO_M}  # factor to feet
