@@ -184,6 +184,7 @@ def test_ablation_switches_change_the_model(prepared):
                                                                      b)["params"]))
     base = count()
     assert count(use_info=False) == PARAM_COUNTS["cs_lstm"]
+    assert count(enc_input="position_velocity") == base + 2 * 32  # the embedding's two extra inputs
     assert count(gcn_layers=3) == base + 64 * 64
     assert count(gcn_width=32) != base
     assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 128  # x_traj and its rows of the fuse layer

@@ -126,10 +126,19 @@ def test_velocity_input_is_the_scaled_finite_difference():
     np.testing.assert_allclose(x[0, 1:, 2:], np.broadcast_to([0.1, 1.2], (15, 2)), rtol=1e-4)  # 10 * 0.2 s * v / scale
     np.testing.assert_array_equal(x[0, 0, 2:], 0.0)
     np.testing.assert_allclose(encoder_input(jnp.asarray(hist), scale, "position"), hist / [10.0, 100.0], rtol=1e-6)
+    # relative: two targets (60 and 40 ft/s ahead), a neighbour of each at 70 ft/s and a padding row
+    hists = np.concatenate([hist, hist * [1.0, 40 / 60], hist * [0.0, 70 / 60] + [12.0, 30.0],
+                            hist * [0.0, 70 / 60], np.zeros_like(hist)])
+    rel = np.asarray(encoder_input(jnp.asarray(hists), scale, "position_relative_velocity", jnp.asarray([0, 1, 2])))
+    np.testing.assert_allclose(rel[:2], encoder_input(jnp.asarray(hists[:2]), scale, "position_velocity"), rtol=1e-6)
+    np.testing.assert_allclose(rel[2:4, 1:, 2:], [np.broadcast_to([-0.1, 0.2], (15, 2)), np.broadcast_to([-0.1, 0.6], (15, 2))],
+                               rtol=1e-4, atol=1e-6)  # 10 * 0.2 s * (v_nbr - v_target) / scale
+    np.testing.assert_allclose(rel[:, :, :2], hists / [10.0, 100.0], rtol=1e-6)
 
 
 @pytest.mark.parametrize("kw", [dict(fuse_norm="layer"), dict(fuse_norm="none"), dict(branch_norm=True),
-                                dict(enc_input="position_velocity"), dict(gcn_cell_embed=True)])
+                                dict(enc_input="position_velocity"), dict(enc_input="position_relative_velocity"),
+                                dict(gcn_cell_embed=True)])
 def test_recipe_switches_keep_padding_invariance(prepared, kw):
     """Extra neighbour padding changes no real output for the new switches."""
     prep = prepared[0]

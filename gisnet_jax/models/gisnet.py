@@ -31,7 +31,7 @@ __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneu
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
-ENC_INPUTS = ("position", "position_velocity")
+ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
@@ -68,8 +68,9 @@ class ModelConfig:
     # baseline); "displacement" (the paper's form): the summed displacements are the positions
     # (a constant output is constant velocity); "position": positions directly
     output: str = "cv_residual"
-    # encoder input per history point: "position" (the paper's (x, y)) or "position_velocity"
-    # (x, y and the finite-difference velocity, scaled like the positions)
+    # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
+    # (x, y and the finite-difference velocity, scaled like the positions) or
+    # "position_relative_velocity" (the same, but a neighbour's velocity relative to its target's)
     enc_input: str = "position"
     # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
     # also be layer-normalised before the concatenation so that no branch drowns the others
@@ -159,7 +160,8 @@ class TrajectoryModel(nn.Module):
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
         if cfg.needs_neighbours:
             # one pass of the shared LSTM over targets and the neighbour budget together
-            enc = encoder(encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input))
+            enc = encoder(encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input,
+                                        batch.nbr_scene))
             target_enc, nbr_enc = enc[:b], enc[b:]
         else:
             target_enc, nbr_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input)), None
@@ -287,14 +289,20 @@ def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig)
     return jnp.concatenate([out, sigma, rho], axis=-1)
 
 
-def encoder_input(hist: Array, scale: Array, kind: str) -> Array:
-    """Per-point encoder input [V, T, 2 or 4] from histories [V, T, 2] in feet.
+def encoder_input(hist: Array, scale: Array, kind: str, nbr_scene: Array | None = None) -> Array:
+    """Per-point encoder input [V, T, 2 or 4] from histories [V, T, 2] in feet: the targets,
+    then (with `nbr_scene`, the scene of each further row) their neighbours.
 
     "position": the scaled positions; "position_velocity": also the scaled displacement
-    since the previous point (0 at the first point), times 10 so that it is of order one.
+    since the previous point (0 at the first point), times 10 so that it is of order one;
+    "position_relative_velocity": the same, but a neighbour's displacement minus its target's.
     """
     x = hist / scale
     if kind == "position":
         return x
     d = jnp.concatenate([jnp.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], axis=1) * 10.0
+    if kind == "position_relative_velocity" and nbr_scene is not None:
+        b = hist.shape[0] - nbr_scene.shape[0]
+        own = d[:b]
+        d = jnp.concatenate([own, d[b:] - own[jnp.minimum(nbr_scene, b - 1)]])  # padding rows: any target
     return jnp.concatenate([x, d], axis=-1)
