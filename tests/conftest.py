@@ -1,4 +1,5 @@
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +8,12 @@ import pytest
 # Tests compile many shapes: partly unrolled scans compile faster and compute the same
 # (tests/test_models.py checks that full unrolling gives the same outputs).
 os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
+# Many tests, and the scripts they start, compile the same small models: XLA's persistent
+# compilation cache shares those compilations across tests, processes and runs. Entries are
+# keyed by the compiled program, the JAX version and the flags, so a stale entry is never used.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      str(Path(tempfile.gettempdir()) / f"gisnet-jax-tests-xla-cache-{os.getuid()}"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
 import jax  # noqa: E402
 

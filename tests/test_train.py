@@ -1,6 +1,7 @@
 """End to end: train -> checkpoint -> evaluate, resume, refusal, results, predictor."""
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -313,8 +314,10 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
 
 
 def _start_cli(args, cwd=None):
+    # without the tests' compilation cache: the interrupt must land while the step compiles
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd)
+                            stderr=subprocess.PIPE, text=True, cwd=cwd, env=env)
 
 
 def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
