@@ -134,10 +134,14 @@ def test_velocity_input_is_the_scaled_finite_difference():
     np.testing.assert_allclose(rel[2:4, 1:, 2:], [np.broadcast_to([-0.1, 0.2], (15, 2)), np.broadcast_to([-0.1, 0.6], (15, 2))],
                                rtol=1e-4, atol=1e-6)  # 10 * 0.2 s * (v_nbr - v_target) / scale
     np.testing.assert_allclose(rel[:, :, :2], hists / [10.0, 100.0], rtol=1e-6)
+    own = np.asarray(encoder_input(jnp.asarray(hists), scale, "position_target_velocity", jnp.asarray([0, 1, 2])))
+    np.testing.assert_array_equal(own[:2], rel[:2])
+    np.testing.assert_array_equal(own[2:, :, 2:], 0.0)
 
 
 @pytest.mark.parametrize("kw", [dict(fuse_norm="layer"), dict(fuse_norm="none"), dict(branch_norm=True),
                                 dict(enc_input="position_velocity"), dict(enc_input="position_relative_velocity"),
+                                dict(enc_input="position_target_velocity"),
                                 dict(gcn_cell_embed=True)])
 def test_recipe_switches_keep_padding_invariance(prepared, kw):
     """Extra neighbour padding changes no real output for the new switches."""

@@ -31,7 +31,7 @@ __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneu
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
-ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity")
+ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "position_target_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
@@ -71,6 +71,7 @@ class ModelConfig:
     # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
     # (x, y and the finite-difference velocity, scaled like the positions) or
     # "position_relative_velocity" (the same, but a neighbour's velocity relative to its target's)
+    # or "position_target_velocity" (the velocity of the target only; zeros for neighbours)
     enc_input: str = "position"
     # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
     # also be layer-normalised before the concatenation so that no branch drowns the others
@@ -295,7 +296,8 @@ def encoder_input(hist: Array, scale: Array, kind: str, nbr_scene: Array | None 
 
     "position": the scaled positions; "position_velocity": also the scaled displacement
     since the previous point (0 at the first point), times 10 so that it is of order one;
-    "position_relative_velocity": the same, but a neighbour's displacement minus its target's.
+    "position_relative_velocity": the same, but a neighbour's displacement minus its target's;
+    "position_target_velocity": the target's displacement, zeros for the neighbours.
     """
     x = hist / scale
     if kind == "position":
@@ -305,4 +307,7 @@ def encoder_input(hist: Array, scale: Array, kind: str, nbr_scene: Array | None 
         b = hist.shape[0] - nbr_scene.shape[0]
         own = d[:b]
         d = jnp.concatenate([own, d[b:] - own[jnp.minimum(nbr_scene, b - 1)]])  # padding rows: any target
+    elif kind == "position_target_velocity" and nbr_scene is not None:
+        b = hist.shape[0] - nbr_scene.shape[0]
+        d = jnp.concatenate([d[:b], jnp.zeros_like(d[b:])])
     return jnp.concatenate([x, d], axis=-1)

@@ -172,8 +172,9 @@ ABLATION_FLAGS = (
                                                            "displacements that correct the constant-velocity "
                                                            "extrapolation")),
     ("--enc-input", "enc_input", dict(choices=ENC_INPUTS, help="encoder input per history point: (x, y) as in the "
-                                                               "paper, or also the velocity (for neighbours "
-                                                               "optionally relative to their target's)")),
+                                                               "paper, or also the velocity (of every vehicle, "
+                                                               "for neighbours relative to their target's, or "
+                                                               "of the target only)")),
     ("--head", "head", dict(choices=HEADS, help="output per step: deterministic (x, y), or a bivariate normal "
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
     ("--nbr-dropout", "nbr_dropout", dict(type=float, help="in training, hide each neighbour from the social and "
