@@ -314,10 +314,19 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
 
 
 def _start_cli(args, cwd=None):
-    # without the tests' compilation cache: the interrupt must land while the step compiles
+    """The CLI as a user's shell starts it. Without the tests' compilation cache: the interrupt
+    must land while the step compiles. With SIGINT's default action: a test worker may be
+    ignoring SIGINT (seen when this was a worker's last test), and an ignored signal stays
+    ignored in a child, while a handled one is reset to the default."""
+    import signal
+
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=cwd, env=env)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen([sys.executable, "-m", "experiments.train_ngsim", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=cwd, env=env)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
@@ -335,8 +344,8 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
         assert line or p.poll() is None, p.stderr.read()
     time.sleep(1.0)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=120)
-    assert p.returncode == 130, (p.returncode, err)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130, (p.returncode, err, out[-1000:])
     assert "run the same command to resume" in err and f"--workdir {wd}" in err, err
     # 2. after the first checkpoint
     p = _start_cli(args)
