@@ -303,11 +303,12 @@ def encoder_input(hist: Array, scale: Array, kind: str, nbr_scene: Array | None 
     if kind == "position":
         return x
     d = jnp.concatenate([jnp.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], axis=1) * 10.0
-    if kind == "position_relative_velocity" and nbr_scene is not None:
+    if kind != "position_velocity" and nbr_scene is not None:
         b = hist.shape[0] - nbr_scene.shape[0]
-        own = d[:b]
-        d = jnp.concatenate([own, d[b:] - own[jnp.minimum(nbr_scene, b - 1)]])  # padding rows: any target
-    elif kind == "position_target_velocity" and nbr_scene is not None:
-        b = hist.shape[0] - nbr_scene.shape[0]
-        d = jnp.concatenate([d[:b], jnp.zeros_like(d[b:])])
+        own, nbr = d[:b], d[b:]
+        if kind == "position_relative_velocity":
+            nbr = nbr - own[jnp.minimum(nbr_scene, b - 1)]  # padding rows: any target
+        else:  # "position_target_velocity"
+            nbr = jnp.zeros_like(nbr)
+        d = jnp.concatenate([own, nbr])
     return jnp.concatenate([x, d], axis=-1)
