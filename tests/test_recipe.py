@@ -8,6 +8,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from conftest import small_batch
@@ -233,3 +234,35 @@ def test_mirror_augmentation_predicts_each_scene_or_its_mirror_image_mirrored_ba
     twice = mirror_batch(mirror_batch(b, flip), flip)
     for name in ("hist", "fut", "nbr_hist", "nbr_cell", "maneuver"):
         np.testing.assert_array_equal(getattr(twice, name), getattr(b, name), err_msg=name)
+
+
+def test_step_weights_weigh_each_future_step_of_the_loss(prepared):
+    """With --step-weight-power P the update is that of the loss sum_k w_k * se_k, w_k
+    proportional to (k + 1)^-P with mean 1; the reported loss stays the plain MSE."""
+    from gisnet_jax.training import step_weights
+
+    assert step_weights(0.0) is None
+    w = np.asarray(step_weights(1.0))
+    np.testing.assert_allclose(w.mean(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(w[0] / w[4], 5.0, rtol=1e-6)
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config("cs_lstm", dropout=0.0, fuse_norm="none"))
+    tx = optax.sgd(1.0)  # the update is minus the gradient
+    state = init_state(model, tx, b, 0)
+
+    def reference(p):  # plain autodiff of the hand-weighted mean loss
+        pred = model.apply({"params": p, "batch_stats": state.batch_stats}, b, train=True)
+        mask = jnp.asarray(b.fut_mask & b.sample_mask[:, None])
+        se = jnp.sum((pred - b.fut) ** 2, -1)
+        return jnp.sum(jnp.where(mask, w * se, 0.0)) / jnp.sum(mask), jnp.sum(jnp.where(mask, se, 0.0)) / jnp.sum(mask)
+
+    (_, mse), g = jax.value_and_grad(reference, has_aux=True)(state.params)
+    expect = jax.tree.map(lambda p, d: np.asarray(p - d), state.params, g)
+    new, metrics = make_train_step(model, tx, weights=jnp.asarray(w))(state, b)
+    np.testing.assert_allclose(float(metrics["loss"]), float(mse), rtol=1e-5)
+    jax.tree.map(lambda a, e: np.testing.assert_allclose(a, e, rtol=1e-4, atol=1e-5), new.params, expect)
+    # and the weights matter: the unweighted step goes elsewhere
+    plain, _ = make_train_step(model, tx)(init_state(model, tx, b, 0), b)
+    assert max(float(jnp.max(jnp.abs(a - c))) for a, c in zip(jax.tree.leaves(plain.params),
+                                                             jax.tree.leaves(new.params))) > 1e-6
+

@@ -15,10 +15,11 @@ from gisnet_jax.training.config import SCHEDULES, TrainConfig, build_model, trai
 from gisnet_jax.training.data import batch_spec, default_cache_root, load_data
 from gisnet_jax.training.loop import train_and_evaluate
 from gisnet_jax.training.step import (TrainState, eval_variables, init_state, learning_rate, make_optimizer,
-                                      make_train_step, masked_mse)
+                                      make_train_step, masked_mse, step_weights)
 from gisnet_jax.training.workdir import evaluate_workdir, load_run_config, restore_variables
 
 __all__ = ["CheckpointStore", "open_checkpoint", "SCHEDULES", "TrainConfig", "build_model", "train_config_from_dict",
            "batch_spec", "default_cache_root", "load_data", "train_and_evaluate", "TrainState", "eval_variables",
-           "init_state", "learning_rate", "make_optimizer", "make_train_step", "masked_mse", "evaluate_workdir",
+           "init_state", "learning_rate", "make_optimizer", "make_train_step", "masked_mse", "step_weights",
+           "evaluate_workdir",
            "load_run_config", "restore_variables"]

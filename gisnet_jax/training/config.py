@@ -78,6 +78,9 @@ class TrainConfig:
     # with the Gaussian head: MSE on the means for this many steps, then the negative
     # log-likelihood (None: the first half of training), as CS-LSTM pre-trains
     mse_steps: int | None = None
+    # loss weight of future step k (k = 0 .. 24) proportional to (k + 1)^-power, mean 1; 0: every
+    # step alike (the paper's MSE); not in the paper
+    step_weight_power: float = 0.0
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -110,7 +113,7 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None}
+            "augment": None, "step_weight_power": 0.0}
 
 
 def build_model(config: TrainConfig):
@@ -213,6 +216,8 @@ TRAIN_FLAGS = (
                                                   "improvement")),
     ("--mse-steps", "mse_steps", dict(type=int, help="with --head gaussian: MSE steps before the NLL (default: "
                                                     "half of training)")),
+    ("--step-weight-power", "step_weight_power", dict(type=float, help="weigh future step k's loss by (k + 1)^-P, "
+                                                                      "mean 1 (not in the paper)")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
                                                           "budget: one per device (default: --devices)")),
 )

@@ -35,7 +35,7 @@ from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
                                           plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
-                                      make_sharded_train_step, make_train_step)
+                                      make_sharded_train_step, make_train_step, step_weights)
 from gisnet_jax.training.workdir import (check_workdir_config, record_extension, result_record, truncate_metrics,
                                          write_run_config)
 
@@ -197,11 +197,12 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     cfg = run.config
     # the step the loss turns from MSE to NLL (Gaussian head), kept with the checkpoints
     nll_from = meta.setdefault("nll_from", cfg.nll_from(run.total))
+    weights = step_weights(cfg.step_weight_power)
     if run.mesh is None:
-        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from)
+        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights)
     else:
         train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh,
-                                             nll_from)
+                                             nll_from, weights)
     validator = _Validator(run)
     batches = _Batches(run)
     out = _Progress(run, step, progress)

@@ -20,8 +20,8 @@ from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.models.gisnet import maneuver_classes
 from gisnet_jax.training.config import TrainConfig
 
-__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "make_train_step", "make_sharded_train_step",
-           "make_bn_recompute", "learning_rate", "make_optimizer"]
+__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "step_weights", "make_train_step",
+           "make_sharded_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
 
 
 @flax.struct.dataclass
@@ -59,6 +59,15 @@ def masked_mse(pred, batch):
     return jnp.sum(jnp.where(mask, err, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
 
 
+def step_weights(power: float) -> jax.Array | None:
+    """Per-future-step loss weights proportional to (k + 1)^-power for steps k = 0 .. 24,
+    scaled to a mean of 1; None for power 0 (every step alike, the paper's loss)."""
+    if power == 0:
+        return None
+    w = jnp.arange(1, T_FUT + 1, dtype=jnp.float32) ** -power
+    return w / jnp.mean(w)
+
+
 def maneuver_cross_entropy(out: dict, batch):
     """(summed cross-entropy of the lateral and the longitudinal class, number of real scenes)."""
     lat, lon = maneuver_classes(batch.maneuver)
@@ -68,24 +77,26 @@ def maneuver_cross_entropy(out: dict, batch):
     return jnp.sum(jnp.where(real, ce, 0.0)), jnp.sum(real).astype(ce.dtype)
 
 
-def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None):
+def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, weights=None):
     """train_step(state, batch) -> (state, metrics); jitted, donating the state.
 
     The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
-    `nll_from` on, the negative log-likelihood. With ema > 0 the state also keeps an
+    `nll_from` on, the negative log-likelihood. `weights` (from `step_weights`, None: all
+    equal) weigh each future step's term of the loss; the reported loss stays the plain MSE.
+    With ema > 0 the state also keeps an
     exponential moving average of the parameters, with decay min(ema, (1 + step) / (10 + step))
     so that early steps are not averaged in for long.
     """
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights)
         return _apply_gradients(state, tx, ema, sums, jax.tree.map(lambda g: g / sums["count"], grads))
 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None):
+def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None, weights=None):
     """The same step with the batch split across the devices of `mesh` (leading axis of every
     batch leaf: one device part each). `model` must be built with the mesh's axis name, so
     that batch norm and dropout see the global batch. The loss sums, valid-step counts and
@@ -97,7 +108,7 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
 
     def local(state, rng, batch):
         batch = jax.tree.map(lambda x: x[0], batch)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights)
         sums = {k: (v if k == "batch_stats" else jax.lax.psum(v, AXIS)) for k, v in sums.items()}
         return sums, jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / sums["count"], grads)
 
@@ -112,10 +123,11 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None):
+def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, weights=None):
     """(summed loss, sums), and the gradient of the summed loss: sums holds the squared error
     (ft^2) and, for a Gaussian head, the NLL over valid future steps, their count and the new
-    batch-norm statistics."""
+    batch-norm statistics. With `weights` the loss weighs each future step's terms by its
+    weight; the sums stay unweighted."""
 
     def loss_fn(p):
         out, updates = model.apply({"params": p, "batch_stats": state.batch_stats}, batch, train=True,
@@ -123,13 +135,16 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None):
         pred = out["pred"] if isinstance(out, dict) else out
         mask = batch.fut_mask & batch.sample_mask[:, None]
         total = lambda x: jnp.sum(jnp.where(mask, x, 0.0))
-        sse = total(jnp.sum((pred[..., :2] - batch.fut) ** 2, -1))
+        weighted = total if weights is None else (lambda x: total(weights * x))
+        se = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
+        sse = total(se)
         sums = {"sse": sse, "count": jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype),
                 "batch_stats": updates.get("batch_stats", state.batch_stats)}
-        loss = sse
+        loss = sse if weights is None else weighted(se)
         if nll_from is not None:
-            sums["nll"] = total(gaussian_terms(pred, batch.fut)[0])
-            loss = jnp.where(state.step >= nll_from, sums["nll"], sse)
+            nll = gaussian_terms(pred, batch.fut)[0]
+            sums["nll"] = total(nll)
+            loss = jnp.where(state.step >= nll_from, weighted(nll), loss)
         if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
             sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
             # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds
