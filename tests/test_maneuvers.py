@@ -139,3 +139,28 @@ def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
     assert sorted(p.name for p in written) == ["learning_curves.png", "rmse_vs_horizon.png", "trajectories.png",
                                                "uncertainty.png"]
     assert all(p.stat().st_size > 10_000 for p in written)
+
+
+def test_maneuver_weight_scales_the_classification_loss_only(prepared):
+    """The maneuver heads learn from the classification loss alone, so their gradient scales
+    with --maneuver-weight; the decoder learns from the trajectory loss alone, so its
+    gradient does not change."""
+    import optax
+
+    from gisnet_jax.training import init_state, make_train_step
+
+    model = create_model(model_config("gisnet", head="gaussian", maneuvers=True, dropout=0.0, fuse_norm="none"))
+    b = small_batch(prepared[0], 8)
+    tx = optax.sgd(1.0)  # the update is minus the gradient
+    state = init_state(model, tx, b, 0)
+    before = jax.tree.map(np.asarray, state.params)
+    moved = {}
+    for w in (1.0, 3.0):
+        new, _ = make_train_step(model, tx, maneuver_weight=w)(init_state(model, tx, b, 0), b)
+        moved[w] = jax.tree.map(lambda a, p: np.asarray(a) - p, new.params, before)
+    for head in ("lat_head", "lon_head"):
+        g1 = moved[1.0][head]["kernel"]
+        assert np.abs(g1).max() > 1e-6
+        np.testing.assert_allclose(moved[3.0][head]["kernel"], 3.0 * g1, rtol=1e-4, atol=1e-8)
+    np.testing.assert_allclose(moved[3.0]["decoder"]["out"]["kernel"], moved[1.0]["decoder"]["out"]["kernel"],
+                               rtol=1e-5, atol=1e-8)

@@ -81,6 +81,9 @@ class TrainConfig:
     # loss weight of future step k (k = 0 .. 24) proportional to (k + 1)^-power, mean 1; 0: every
     # step alike (the paper's MSE); not in the paper
     step_weight_power: float = 0.0
+    # with maneuvers: the weight of the classification loss (1: per scene as much as the mean
+    # loss of one future step, as CS-LSTM(M) adds the mean cross-entropy to the mean loss)
+    maneuver_weight: float = 1.0
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -113,7 +116,8 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "step_weight_power": 0.0}
+            "augment": None, "step_weight_power": 0.0,
+            "maneuver_weight": 1.0}
 
 
 def build_model(config: TrainConfig):
@@ -218,6 +222,8 @@ TRAIN_FLAGS = (
                                                     "half of training)")),
     ("--step-weight-power", "step_weight_power", dict(type=float, help="weigh future step k's loss by (k + 1)^-P, "
                                                                       "mean 1 (not in the paper)")),
+    ("--maneuver-weight", "maneuver_weight", dict(type=float, help="with --maneuvers on: weight of the maneuver "
+                                                                  "classification loss")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
                                                           "budget: one per device (default: --devices)")),
 )

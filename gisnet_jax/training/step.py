@@ -77,26 +77,28 @@ def maneuver_cross_entropy(out: dict, batch):
     return jnp.sum(jnp.where(real, ce, 0.0)), jnp.sum(real).astype(ce.dtype)
 
 
-def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, weights=None):
+def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, weights=None,
+                    maneuver_weight: float = 1.0):
     """train_step(state, batch) -> (state, metrics); jitted, donating the state.
 
     The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
     `nll_from` on, the negative log-likelihood. `weights` (from `step_weights`, None: all
     equal) weigh each future step's term of the loss; the reported loss stays the plain MSE.
-    With ema > 0 the state also keeps an
+    With maneuvers, the classification loss is added times `maneuver_weight`. With ema > 0 the state also keeps an
     exponential moving average of the parameters, with decay min(ema, (1 + step) / (10 + step))
     so that early steps are not averaged in for long.
     """
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight)
         return _apply_gradients(state, tx, ema, sums, jax.tree.map(lambda g: g / sums["count"], grads))
 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None, weights=None):
+def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None, weights=None,
+                            maneuver_weight: float = 1.0):
     """The same step with the batch split across the devices of `mesh` (leading axis of every
     batch leaf: one device part each). `model` must be built with the mesh's axis name, so
     that batch norm and dropout see the global batch. The loss sums, valid-step counts and
@@ -108,7 +110,7 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
 
     def local(state, rng, batch):
         batch = jax.tree.map(lambda x: x[0], batch)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight)
         sums = {k: (v if k == "batch_stats" else jax.lax.psum(v, AXIS)) for k, v in sums.items()}
         return sums, jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / sums["count"], grads)
 
@@ -123,7 +125,8 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
     return jax.jit(train_step, donate_argnums=0)
 
 
-def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, weights=None):
+def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, weights=None,
+                    maneuver_weight: float = 1.0):
     """(summed loss, sums), and the gradient of the summed loss: sums holds the squared error
     (ft^2) and, for a Gaussian head, the NLL over valid future steps, their count and the new
     batch-norm statistics. With `weights` the loss weighs each future step's terms by its
@@ -148,8 +151,9 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
         if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
             sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
             # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds
-            # the mean cross-entropy to the mean NLL); the gradient is divided by the step count
-            loss = loss + T_FUT * sums["maneuver_ce"]
+            # the mean cross-entropy to the mean NLL), times maneuver_weight; the gradient is
+            # divided by the step count
+            loss = loss + maneuver_weight * T_FUT * sums["maneuver_ce"]
         return loss, sums
 
     return jax.value_and_grad(loss_fn, has_aux=True)(state.params)
