@@ -266,3 +266,13 @@ def test_step_weights_weigh_each_future_step_of_the_loss(prepared):
     assert max(float(jnp.max(jnp.abs(a - c))) for a, c in zip(jax.tree.leaves(plain.params),
                                                              jax.tree.leaves(new.params))) > 1e-6
 
+
+
+def test_old_workdirs_keep_the_unweighted_loss_they_were_trained_with():
+    from gisnet_jax.ablation import VARIANTS
+    from gisnet_jax.training import train_config_from_dict
+
+    assert TrainConfig().step_weight_power == 2.0  # the default recipe (docs/recipe.md, section 8)
+    old = {k: v for k, v in TrainConfig().to_dict().items() if k != "step_weight_power"}
+    assert train_config_from_dict(old).step_weight_power == 0.0
+    assert VARIANTS["gisnet-paper_recipe"][1]["step_weight_power"] == 0.0

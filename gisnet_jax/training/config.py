@@ -78,9 +78,10 @@ class TrainConfig:
     # with the Gaussian head: MSE on the means for this many steps, then the negative
     # log-likelihood (None: the first half of training), as CS-LSTM pre-trains
     mse_steps: int | None = None
-    # loss weight of future step k (k = 0 .. 24) proportional to (k + 1)^-power, mean 1; 0: every
-    # step alike (the paper's MSE); not in the paper
-    step_weight_power: float = 0.0
+    # loss weight of future step k (k = 0 .. 24) proportional to (k + 1)^-power, mean 1, so that
+    # the short horizons are not drowned by the squared metres of the long ones; 0: every step
+    # alike (the paper's MSE). Not in the paper: see docs/recipe.md, section 8
+    step_weight_power: float = 2.0
     # with maneuvers: the weight of the classification loss (1: per scene as much as the mean
     # loss of one future step, as CS-LSTM(M) adds the mean cross-entropy to the mean loss)
     maneuver_weight: float = 1.0
@@ -131,7 +132,7 @@ def build_model(config: TrainConfig):
 # Options added after the first workdirs were written, with the value that a run without
 # them had (so that an old workdir still resumes and rescores as it was trained).
 LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
-                       "ema": 0.0}
+                       "ema": 0.0, "step_weight_power": 0.0}
 
 
 def train_config_from_dict(d: dict) -> TrainConfig:
@@ -221,7 +222,8 @@ TRAIN_FLAGS = (
     ("--mse-steps", "mse_steps", dict(type=int, help="with --head gaussian: MSE steps before the NLL (default: "
                                                     "half of training)")),
     ("--step-weight-power", "step_weight_power", dict(type=float, help="weigh future step k's loss by (k + 1)^-P, "
-                                                                      "mean 1 (not in the paper)")),
+                                                                      "scaled to mean 1 (not in the paper); 0 weighs "
+                                                                      "every step alike, as the paper does")),
     ("--maneuver-weight", "maneuver_weight", dict(type=float, help="with --maneuvers on: weight of the maneuver "
                                                                   "classification loss")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
