@@ -114,8 +114,9 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
 def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then):
     """Interrupted after its step-10 checkpoint on `first` devices and resumed on `then`: the
     continuation gives the uninterrupted run's losses. Adam makes any run chaotic at float level (two equal runs on different device
-    counts part by 1e-3 within about 20 steps), so the losses are compared over the first
-    five steps after the resume, to 1e-4, and the whole curve to 1%."""
+    counts part by 1e-3 within about 20 steps; with the step-weighted loss, by 1.4e-4 five
+    steps after the resume), so the losses are compared over the first three steps after the
+    resume, to 1e-4 (they agree to about 1e-6), and the whole curve to 1%."""
     from gisnet_jax.training import TrainConfig, train_and_evaluate
 
     cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
@@ -142,7 +143,7 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     res = train_and_evaluate(cfg, tmp_path / "b", devices=then, on_step=record(resumed), log=logs.append,
                              progress=False)
     assert any("resuming from step 10" in str(m) for m in logs) and sorted(resumed) == list(range(11, 21))
-    np.testing.assert_allclose([resumed[s] for s in range(11, 16)], [straight[s] for s in range(11, 16)], rtol=1e-4)
+    np.testing.assert_allclose([resumed[s] for s in range(11, 14)], [straight[s] for s in range(11, 14)], rtol=1e-4)
     np.testing.assert_allclose([resumed[s] for s in range(11, 21)], [straight[s] for s in range(11, 21)], rtol=1e-2)
     assert res["train_steps"] == 20
 

@@ -87,7 +87,8 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     displacements, trained the same way, measured 2.2 m at 0.2 s against CV's 0.28 m here,
     and after 1,500 steps on the synthetic default 0.50 m against 0.24 m. The barely trained
     neighbour branches still add noise: 0.33 m against 0.28 m at 0.2 s with the leak-free
-    neighbour rule, whose test scenes hold more neighbours than the reference rule's.)"""
+    neighbour rule, whose test scenes hold more neighbours than the reference rule's, and the
+    unweighted loss.)"""
     wd, res = run_a
     from gisnet_jax.evaluate import evaluate_split, make_eval_step, rmse_from_predictions
     from gisnet_jax.models import create_model
