@@ -21,5 +21,4 @@ from gisnet_jax.training.workdir import evaluate_workdir, load_run_config, resto
 __all__ = ["CheckpointStore", "open_checkpoint", "SCHEDULES", "TrainConfig", "build_model", "train_config_from_dict",
            "batch_spec", "default_cache_root", "load_data", "train_and_evaluate", "TrainState", "eval_variables",
            "init_state", "learning_rate", "make_optimizer", "make_train_step", "masked_mse", "step_weights",
-           "evaluate_workdir",
-           "load_run_config", "restore_variables"]
+           "evaluate_workdir", "load_run_config", "restore_variables"]

@@ -117,8 +117,7 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "step_weight_power": 0.0,
-            "maneuver_weight": 1.0}
+            "augment": None, "step_weight_power": 0.0, "maneuver_weight": 1.0}
 
 
 def build_model(config: TrainConfig):

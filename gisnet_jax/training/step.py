@@ -84,9 +84,9 @@ def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, we
     The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
     `nll_from` on, the negative log-likelihood. `weights` (from `step_weights`, None: all
     equal) weigh each future step's term of the loss; the reported loss stays the plain MSE.
-    With maneuvers, the classification loss is added times `maneuver_weight`. With ema > 0 the state also keeps an
-    exponential moving average of the parameters, with decay min(ema, (1 + step) / (10 + step))
-    so that early steps are not averaged in for long.
+    With maneuvers, the classification loss is added times `maneuver_weight`. With ema > 0
+    the state also keeps an exponential moving average of the parameters, with decay
+    min(ema, (1 + step) / (10 + step)) so that early steps are not averaged in for long.
     """
 
     def train_step(state: TrainState, batch):
@@ -143,7 +143,7 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
         sse = total(se)
         sums = {"sse": sse, "count": jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype),
                 "batch_stats": updates.get("batch_stats", state.batch_stats)}
-        loss = sse if weights is None else weighted(se)
+        loss = weighted(se)
         if nll_from is not None:
             nll = gaussian_terms(pred, batch.fut)[0]
             sums["nll"] = total(nll)
