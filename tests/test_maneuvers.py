@@ -7,6 +7,7 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from conftest import predicted_distribution, small_batch
@@ -145,8 +146,6 @@ def test_maneuver_weight_scales_the_classification_loss_only(prepared):
     """The maneuver heads learn from the classification loss alone, so their gradient scales
     with --maneuver-weight; the decoder learns from the trajectory loss alone, so its
     gradient does not change."""
-    import optax
-
     from gisnet_jax.training import init_state, make_train_step
 
     model = create_model(model_config("gisnet", head="gaussian", maneuvers=True, dropout=0.0, fuse_norm="none"))

@@ -267,7 +267,6 @@ def test_step_weights_weigh_each_future_step_of_the_loss(prepared):
                                                              jax.tree.leaves(new.params))) > 1e-6
 
 
-
 def test_old_workdirs_keep_the_unweighted_loss_they_were_trained_with():
     from gisnet_jax.ablation import VARIANTS
     from gisnet_jax.training import train_config_from_dict
