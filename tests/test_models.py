@@ -168,8 +168,8 @@ def test_second_batch_of_same_shapes_does_not_retrace(prepared):
 
 
 # Exact parameter counts of every named model at the default sizes.
-PARAM_COUNTS = {"cv": 0, "v_lstm": 163_330, "s_lstm": 373_330, "cs_lstm": 213_586, "nls_lstm": 193_746,
-                "gisnet": 229_970}
+PARAM_COUNTS = {"cv": 0, "v_lstm": 163_394, "s_lstm": 373_394, "cs_lstm": 213_650, "nls_lstm": 193_810,
+                "gisnet": 230_034}
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
@@ -184,7 +184,8 @@ def test_ablation_switches_change_the_model(prepared):
                                                                      b)["params"]))
     base = count()
     assert count(use_info=False) == PARAM_COUNTS["cs_lstm"]
-    assert count(enc_input="position_velocity") == base + 2 * 32  # the embedding's two extra inputs
+    assert count(enc_input="position") == base - 2 * 32  # the embedding's two velocity inputs
+    assert count(enc_input="position_velocity") == base
     assert count(gcn_layers=3) == base + 64 * 64
     assert count(gcn_width=32) != base
     assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 128  # x_traj and its rows of the fuse layer

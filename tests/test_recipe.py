@@ -275,3 +275,30 @@ def test_old_workdirs_keep_the_unweighted_loss_they_were_trained_with():
     old = {k: v for k, v in TrainConfig().to_dict().items() if k != "step_weight_power"}
     assert train_config_from_dict(old).step_weight_power == 0.0
     assert VARIANTS["gisnet-paper_recipe"][1]["step_weight_power"] == 0.0
+
+
+def test_the_target_velocity_default_names_new_runs_and_leaves_old_ones_as_they_were():
+    from gisnet_jax.ablation import VARIANTS
+    from gisnet_jax.models.factory import config_from_dict
+
+    assert model_config("gisnet").enc_input == "position_target_velocity"  # docs/recipe.md, section 9
+    # an old workdir's model, saved before the field existed, is rebuilt with positions only
+    old_model = {k: v for k, v in dataclasses.asdict(model_config("gisnet")).items() if k != "enc_input"}
+    assert config_from_dict(old_model).enc_input == "position"
+    # the default run is named as if the flag were given, so it cannot meet an old default run
+    assert TrainConfig().run_name() == TrainConfig(enc_input="position_target_velocity").run_name()
+    assert TrainConfig().run_name() != TrainConfig(enc_input="position").run_name()
+    assert VARIANTS["gisnet-paper_recipe"][1]["enc_input"] == "position"
+
+
+def test_a_workdir_from_before_the_default_changed_resumes_with_the_old_value_given(tmp_path):
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.errors import ConfigMismatchError
+
+    old_model = dict(dataclasses.asdict(model_config("gisnet")), enc_input="position")
+    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": old_model}))
+    with pytest.raises(ConfigMismatchError, match="enc_input: 'position' there, 'position_target_velocity' now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig())
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position")) == "resume"
+    with pytest.raises(ConfigMismatchError, match="--enc-input: None there, 'position_velocity' now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position_velocity"))

@@ -71,8 +71,9 @@ class ModelConfig:
     # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
     # (x, y and the finite-difference velocity, scaled like the positions) or
     # "position_relative_velocity" (the same, but a neighbour's velocity relative to its target's)
-    # or "position_target_velocity" (the velocity of the target only; zeros for neighbours)
-    enc_input: str = "position"
+    # or "position_target_velocity" (default; not in the paper: the velocity of the target only,
+    # zeros for neighbours; docs/recipe.md, section 9)
+    enc_input: str = "position_target_velocity"
     # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"

@@ -112,12 +112,19 @@ class TrainConfig:
         the run, and the same command with a larger --max-steps or --epochs extends it."""
         opts = {k: v for k, v in self.to_dict().items()
                 if k not in ("max_steps", "epochs") and not (k in _NEUTRAL and v == _NEUTRAL[k])}
+        resolved = model_config(self.model, **self.model_overrides())
+        for k, before in _MODEL_DEFAULT_WAS.items():
+            if opts.get(k) is None and getattr(resolved, k) != before:
+                opts[k] = getattr(resolved, k)  # a new model default is a new run
         return f"{self.model}-{hashlib.sha1(json.dumps(opts, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "step_weight_power": 0.0, "maneuver_weight": 1.0}
+# model defaults that changed after runs were named, with the value they had: a run left at
+# the new default is named as if the switch were given, so it never meets an old run's workdir
+_MODEL_DEFAULT_WAS = {"enc_input": "position"}
 
 
 def build_model(config: TrainConfig):

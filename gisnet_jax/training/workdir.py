@@ -15,7 +15,7 @@ from gisnet_jax.data.batching import iterate_batches
 from gisnet_jax.errors import ConfigMismatchError, GisnetError
 from gisnet_jax.evaluate import HORIZONS_S, evaluate_split, make_eval_step
 from gisnet_jax.io import write_atomic_text, write_json
-from gisnet_jax.models.factory import config_from_dict, create_model, is_trainable
+from gisnet_jax.models.factory import ABLATION_FIELDS, config_from_dict, create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
 from gisnet_jax.training.config import TrainConfig, build_model, train_config_from_dict
 from gisnet_jax.training.data import batch_spec, load_data
@@ -66,6 +66,11 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     saved = json.loads(path.read_text())
     old, new = train_config_from_dict(saved.get("config", {})).to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    # a switch left at the model's default there and given now with the value that default had
+    # is the same run: the way to resume it once the default has changed
+    was = config_from_dict(saved["model_config"]) if "model_config" in saved else None
+    diff = [k for k in diff if not (k in ABLATION_FIELDS and old.get(k) is None and was is not None
+                                    and getattr(was, k) == new.get(k))]
     extend = _extends(old, new, diff)
     if extend:
         diff = []
