@@ -114,3 +114,21 @@ def test_ablation_table_gains_nll_columns():
     assert "mean_nll" not in summary["cv"]
     md = ablation_markdown({"variants": summary, "seeds": [0, 1], "data": "d", "budget": {}, "options": {}})
     assert "| gisnet-gaussian | 2.50 ± 0.50 |" in md and "80% 80% 80% 80% 80%" in md
+
+
+def test_the_step_weights_weigh_the_squared_error_and_not_the_nll(prepared):
+    import optax
+
+    from gisnet_jax.training import init_state, make_train_step
+    from gisnet_jax.training.step import step_weights
+
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config("gisnet", head="gaussian", dropout=0.0))
+    tx = optax.sgd(1.0)  # the parameters move by the gradient itself
+    after = lambda **kw: make_train_step(model, tx, **kw)(init_state(model, tx, b, 0), b)[0].params
+    differ = lambda a, c: max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(c)))
+    w = step_weights(2.0)
+    # in the NLL phase (from step 0 here) the weights change nothing ...
+    assert differ(after(nll_from=0, weights=w), after(nll_from=0)) < 1e-7
+    # ... in the squared-error phase (the NLL from step 10) they do
+    assert differ(after(nll_from=10, weights=w), after(nll_from=10)) > 1e-6

@@ -129,8 +129,8 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
                     maneuver_weight: float = 1.0):
     """(summed loss, sums), and the gradient of the summed loss: sums holds the squared error
     (ft^2) and, for a Gaussian head, the NLL over valid future steps, their count and the new
-    batch-norm statistics. With `weights` the loss weighs each future step's terms by its
-    weight; the sums stay unweighted."""
+    batch-norm statistics. With `weights` the squared error weighs each future step by its
+    weight (the NLL does not); the sums stay unweighted."""
 
     def loss_fn(p):
         out, updates = model.apply({"params": p, "batch_stats": state.batch_stats}, batch, train=True,
@@ -147,7 +147,9 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
         if nll_from is not None:
             nll = gaussian_terms(pred, batch.fut)[0]
             sums["nll"] = total(nll)
-            loss = jnp.where(state.step >= nll_from, weighted(nll), loss)
+            # the step weights balance squared metres, which grow with the horizon; the NLL is
+            # in log units and is not reweighed (weighed, the last steps' sigma barely learned)
+            loss = jnp.where(state.step >= nll_from, total(nll), loss)
         if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
             sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
             # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds
