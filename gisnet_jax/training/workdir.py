@@ -74,9 +74,9 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     extend = _extends(old, new, diff)
     if extend:
         diff = []
-    if not diff and "model_config" in saved:  # the same switches may resolve to other model defaults
+    if not diff and was is not None:  # the same switches may resolve to other model defaults
         as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
-        old_m, new_m = as_json(config_from_dict(saved["model_config"])), as_json(build_model(config)[0])
+        old_m, new_m = as_json(was), as_json(build_model(config)[0])
         changed = [k for k in sorted(old_m) if old_m[k] != new_m.get(k)]
         if changed:
             desc = "; ".join(f"{k}: {old_m[k]!r} there, {new_m.get(k)!r} now" for k in changed)
