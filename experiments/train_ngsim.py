@@ -56,6 +56,8 @@ def main(argv=None):
     if "batch_shards" not in vars(a):  # one sub-batch per device, or as the workdir's run was made
         a.batch_shards = _saved_batch_shards(a.workdir) or jax.device_count()
     config = config_from_args(a)
+    if config.nll_beta > 0 and config.head != "gaussian":
+        raise GisnetError("--nll-beta weighs the NLL, so it needs --head gaussian")
     workdir = a.workdir or f"runs/{config.run_name()}"
     if distributed and a.workdir is None:
         raise GisnetError("a run of several processes needs --workdir (the same shared folder for every process)")

@@ -71,6 +71,8 @@ def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIAN
     for v, seed in pairs:
         model, switches = VARIANTS[v]
         cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
+        if cfg.head != "gaussian":  # the NLL's weights do not concern a deterministic run (nor its name)
+            cfg = dataclasses.replace(cfg, nll_beta=0.0)
         wd = workdir / f"{v}-seed{seed}"
         log(f"{v} seed {seed}: {wd}")
         # a finished run is reused, an interrupted one resumed, a shorter one extended

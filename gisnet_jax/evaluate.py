@@ -100,6 +100,10 @@ def make_eval_step(model):
         if isinstance(out, dict):
             p = jnp.exp(out["mode_logp"])[:, :, None, None]
             sums["sq_weighted"] = per_step(jnp.sum((jnp.sum(p * modes[..., :2], 1) - batch.fut) ** 2, -1))
+            # the labelled maneuver's mode (mode m = lateral m % 3, longitudinal m // 3, as the
+            # labels): the RMSE the modes would give if the maneuver head were always right
+            labelled = jnp.take_along_axis(modes[..., :2], batch.maneuver[:, None, None, None], 1)[:, 0]
+            sums["sq_labelled"] = per_step(jnp.sum((labelled - batch.fut) ** 2, -1))
             real = batch.sample_mask.astype(jnp.int32)
             for name, k, true in zip(("lat", "lon"), (N_LAT, N_LON), maneuver_classes(batch.maneuver)):
                 guess = jnp.argmax(out[f"{name}_logp"], -1)
@@ -149,6 +153,7 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
     out["minfde_m"] = float(totals.get("fde", 0.0)) / scenes * FT_TO_M
     if "sq_weighted" in totals:
         out["rmse_weighted_m"] = rmse_from_sums(totals["sq_weighted"], cnt)[list(HORIZON_STEPS)]
+        out["rmse_labelled_m"] = rmse_from_sums(totals["sq_labelled"], cnt)[list(HORIZON_STEPS)]
         out["maneuver_accuracy"] = maneuver_accuracy(totals["confusion_lat"], totals["confusion_lon"])
     if "nll" in totals:
         out["nll_per_step"] = nll_ft_to_m(per("nll"))
@@ -201,7 +206,10 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
             continue
         name, acc = DISPLAY.get(r["model"], r["model"]), r["maneuver_accuracy"]
         extra += (f"\n{name} (M): the RMSE above is the most likely mode's; the probability-weighted mean of the six "
-                  "modes gives " + " ".join(f"{v:.2f}" for v in r["rmse_weighted_m"]) + " m at 1-5 s. The NLL is "
+                  "modes gives " + " ".join(f"{v:.2f}" for v in r["rmse_weighted_m"]) + " m at 1-5 s"
+                  + ("" if "rmse_labelled_m" not in r else ", the labelled maneuver's mode (as if the maneuver head "
+                     "were always right) " + " ".join(f"{v:.2f}" for v in r["rmse_labelled_m"]) + " m")
+                  + ". The NLL is "
                   f"the six-mode mixture's; the ellipses the most likely mode's. minADE {r['minade_m']:.2f} m, minFDE "
                   f"{r['minfde_m']:.2f} m over the six modes. Maneuver accuracy: lateral {acc['lateral']:.1%}, "
                   f"longitudinal {acc['longitudinal']:.1%}; confusion (rows true, columns predicted):\n\n")

@@ -132,3 +132,44 @@ def test_the_step_weights_weigh_the_squared_error_and_not_the_nll(prepared):
     assert differ(after(nll_from=0, weights=w), after(nll_from=0)) < 1e-7
     # ... in the squared-error phase (the NLL from step 10) they do
     assert differ(after(nll_from=10, weights=w), after(nll_from=10)) > 1e-6
+
+
+def test_beta_nll_gives_the_means_the_squared_error_gradient_and_keeps_each_sigma_optimum():
+    from gisnet_jax.training.step import weighted_nll
+
+    rng = np.random.default_rng(0)
+    n = (6, 25)
+    sigma = rng.uniform(0.5, 20.0, n)
+    pred = jnp.asarray(np.stack([rng.normal(0, 5, n), rng.normal(0, 50, n), sigma, sigma, np.zeros(n)], -1),
+                       jnp.float32)
+    fut = jnp.asarray(np.stack([rng.normal(0, 5, n), rng.normal(0, 50, n)], -1), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=n) > 0.2)
+    loss = lambda p, beta: weighted_nll(gaussian_terms(p, fut)[0], p, mask, beta)
+    nll = gaussian_terms(pred, fut)[0]
+    assert float(loss(pred, 0.0)) == pytest.approx(float(jnp.sum(jnp.where(mask, nll, 0.0))), rel=1e-6)
+    g0, g1 = jax.grad(loss)(pred, 0.0), jax.grad(loss)(pred, 1.0)
+    m = np.asarray(mask)
+    var = sigma ** 2
+    mean_var = var[m].mean()
+    err = np.asarray(pred[..., :2] - fut)
+    # plain NLL: the squared error over each entry's variance; beta = 1: over the batch's mean variance
+    np.testing.assert_allclose(np.asarray(g0[..., :2])[m], (err / var[..., None])[m], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(g1[..., :2])[m], err[m] / mean_var, rtol=1e-4, atol=1e-7)
+    assert np.all(np.asarray(g1)[~m] == 0)
+    # the sigma gradients are the plain ones times the entry's weight: zero where they were
+    np.testing.assert_allclose(np.asarray(g1[..., 2:4])[m], (np.asarray(g0[..., 2:4]) * (var / mean_var)[..., None])[m],
+                               rtol=1e-4, atol=1e-6)
+
+
+def test_beta_nll_changes_the_step_but_not_the_reported_nll(prepared):
+    import optax
+
+    from gisnet_jax.training import init_state, make_train_step
+
+    b = small_batch(prepared[0], 8)
+    model = create_model(model_config("gisnet", head="gaussian", dropout=0.0))
+    tx = optax.sgd(1.0)
+    run = lambda beta: make_train_step(model, tx, nll_from=0, nll_beta=beta)(init_state(model, tx, b, 0), b)
+    (s0, m0), (s1, m1) = run(0.0), run(1.0)
+    assert float(m1["nll"]) == pytest.approx(float(m0["nll"]), rel=1e-6)
+    assert max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(s0.params), jax.tree.leaves(s1.params))) > 1e-6

@@ -70,7 +70,8 @@ def test_maneuver_heads_are_padding_invariant(prepared):
 
 def test_mixture_nll_displacements_and_confusion(prepared):
     model, init = _model()
-    b = small_batch(prepared[0], 8)
+    # every one of the six maneuvers among the labels, so that a mode index taken wrongly shows
+    b = small_batch(prepared[0], 8)._replace(maneuver=np.r_[0, 1, 2, 3, 4, 5, 1, 3].astype(np.int32))
     v = init(model, b)
     out = {k: np.asarray(x, np.float64) for k, x in apply_eval(model)(v, b).items()}
     _, sums = make_eval_step(model)(v, b)
@@ -93,8 +94,12 @@ def test_mixture_nll_displacements_and_confusion(prepared):
     w = (np.exp(out["mode_logp"])[:, :, None, None] * m[..., :2]).sum(1)
     np.testing.assert_allclose(sums["sq_weighted"], np.where(mask, ((w - b.fut) ** 2).sum(-1), 0).sum(0), rtol=1e-4,
                                atol=1e-2)
-    # confusion: rows true, columns predicted; one count per real scene
+    # the labelled maneuver's mode: lateral class + 3 x longitudinal class
     lat_true, lon_true = b.maneuver % 3, b.maneuver // 3
+    own = m[np.arange(8), lat_true + 3 * lon_true, :, :2]
+    np.testing.assert_allclose(sums["sq_labelled"], np.where(mask, ((own - b.fut) ** 2).sum(-1), 0).sum(0), rtol=1e-4,
+                               atol=1e-2)
+    # confusion: rows true, columns predicted; one count per real scene
     want = np.zeros((3, 3), int)
     np.add.at(want, (lat_true, np.argmax(out["lat_logp"], -1)), 1)
     np.testing.assert_array_equal(sums["confusion_lat"], want)
@@ -119,7 +124,7 @@ def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
                       max_steps=30, eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
     train_and_evaluate(cfg, tmp_path / "a", log=lambda *a: None, progress=False)
     res = json.loads((tmp_path / "a" / "results.json").read_text())
-    for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m"):
+    for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m", "rmse_labelled_m"):
         assert len(res[k]) == 5
     acc = res["maneuver_accuracy"]
     assert sum(map(sum, acc["confusion_lateral"])) == res["n_test"] == sum(map(sum, acc["confusion_longitudinal"]))

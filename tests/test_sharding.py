@@ -29,17 +29,19 @@ def _close(a, b, rtol=1e-5):
 
 
 @needs_two
-@pytest.mark.parametrize("shards", [2, 1])
-def test_sharded_step_equals_the_single_device_step(prepared, shards):
+@pytest.mark.parametrize("shards, nll_beta", [(2, None), (1, None), (2, 1.0)])
+def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
     """20 steps on 2 devices (2 sub-batches: one each; 1 sub-batch: half of it each) against
     one device on the same global batches; clipping is active and SGD is scale-sensitive, so
     a wrongly scaled gradient would show, and dropout is on (each scene slot draws the same
-    mask either way)."""
+    mask either way). With `nll_beta`: a Gaussian head trained by beta-NLL, whose weights are
+    normalised over the global batch."""
     prep = prepared[0]
     cfg = TrainConfig(batch_size=32, clip_norm=0.5, batch_shards=shards)
     sub = sub_spec(prep, cfg.batch_size, shards)
     plan = plan_global_batches(prep.nbr_counts(), epoch_order(prep.split_indices("train"), 0, 0, True), sub, shards)[:20]
-    mcfg = model_config("gisnet")
+    mcfg = model_config("gisnet", **({} if nll_beta is None else {"head": "gaussian"}))
+    loss_kw = {} if nll_beta is None else {"nll_from": 0, "nll_beta": nll_beta}
     # SGD: Adam turns the float-level noise in gradients that are zero in exact arithmetic
     # (the fuse layer's bias under batch norm) into full-size steps, so two equal runs drift
     # apart at 1e-3 within 20 steps whatever the device count
@@ -48,15 +50,15 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards):
     to_devices = GlobalBatches(prep, sub, mesh)
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
     state = init_state(model, tx, one(plan[0]), 0, cfg.ema)
-    step1 = make_train_step(model, tx, cfg.ema)
-    step2 = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh)
+    step1 = make_train_step(model, tx, cfg.ema, **loss_kw)
+    step2 = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh, **loss_kw)
     s1, s2 = state, replicate(jax.tree.map(jnp.copy, state), mesh)
     clipped = 0
     for subs in plan:
         s1, m1 = step1(s1, one(subs))
         s2, m2 = step2(s2, to_devices(subs))
         clipped += float(m1["grad_norm"]) > cfg.clip_norm
-        for k in ("loss", "grad_norm"):
+        for k in ("loss", "grad_norm") + (() if nll_beta is None else ("nll",)):
             np.testing.assert_allclose(float(m2[k]), float(m1[k]), rtol=1e-5, err_msg=k)
     assert clipped >= 10  # the check above would see a gradient off by a factor
     _close(s2.params, s1.params)
@@ -93,7 +95,8 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
 
     prep, _ = prepare(synth_dir, tmp_path / "cache_single", log=lambda *a: None)
     sub, plan = w.global_batches(prep)
-    mcfg = model_config("gisnet")
+    mcfg = model_config("gisnet", **({} if nll_beta is None else {"head": "gaussian"}))
+    loss_kw = {} if nll_beta is None else {"nll_from": 0, "nll_beta": nll_beta}
     tx, model = w.optimizer(), create_model(mcfg)
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
     state = init_state(model, tx, make_batch(prep, plan[0][0], sub), 0, 0.995)

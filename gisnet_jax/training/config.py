@@ -85,10 +85,15 @@ class TrainConfig:
     # with maneuvers: the weight of the classification loss (1: per scene as much as the mean
     # loss of one future step, as CS-LSTM(M) adds the mean cross-entropy to the mean loss)
     maneuver_weight: float = 1.0
+    # with the Gaussian head: beta-NLL's power (0: the plain NLL, as CS-LSTM trains); see
+    # training/step.py's weighted_nll
+    nll_beta: float = 0.0
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
             raise GisnetError(f"unknown schedule {self.schedule!r}; valid: {', '.join(SCHEDULES)}")
+        if self.nll_beta < 0:
+            raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
 
     def model_overrides(self) -> dict:
         return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
@@ -121,7 +126,7 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "step_weight_power": 0.0, "maneuver_weight": 1.0}
+            "augment": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position"}
@@ -232,6 +237,10 @@ TRAIN_FLAGS = (
                                                                       "every step alike, as the paper does")),
     ("--maneuver-weight", "maneuver_weight", dict(type=float, help="with --maneuvers on: weight of the maneuver "
                                                                   "classification loss")),
+    ("--nll-beta", "nll_beta", dict(type=float, help="with --head gaussian: weigh each step's NLL by its "
+                                                    "predicted ellipse area (sigma_x sigma_y sqrt(1 - rho^2)) to this "
+                                                    "power, as beta-NLL does, so that the means of uncertain samples "
+                                                    "learn as under MSE (not in CS-LSTM); 0 is the plain NLL")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
                                                           "budget: one per device (default: --devices)")),
 )

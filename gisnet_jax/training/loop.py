@@ -199,10 +199,11 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     nll_from = meta.setdefault("nll_from", cfg.nll_from(run.total))
     weights = step_weights(cfg.step_weight_power)
     if run.mesh is None:
-        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight)
+        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight,
+                                     cfg.nll_beta)
     else:
         train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh,
-                                             nll_from, weights, cfg.maneuver_weight)
+                                             nll_from, weights, cfg.maneuver_weight, cfg.nll_beta)
     validator = _Validator(run)
     batches = _Batches(run)
     out = _Progress(run, step, progress)

@@ -20,7 +20,7 @@ from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.models.gisnet import maneuver_classes
 from gisnet_jax.training.config import TrainConfig
 
-__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "step_weights", "make_train_step",
+__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "step_weights", "weighted_nll", "make_train_step",
            "make_sharded_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
 
 
@@ -68,6 +68,28 @@ def step_weights(power: float) -> jax.Array | None:
     return w / jnp.mean(w)
 
 
+def weighted_nll(nll, pred, mask, beta: float = 0.0, axis: str | None = None):
+    """The NLL summed over the entries of `mask`; with beta > 0, beta-NLL (Seitzer et al.,
+    ICLR 2022): each entry weighed by stop_gradient(sigma_x sigma_y sqrt(1 - rho^2))^beta, the
+    square root of its covariance's determinant to the power beta, over the mean weight of
+    the batch's entries (summed across `axis` under shard_map, so that a split batch weighs as
+    the whole one).
+
+    Plain NLL (beta 0) divides each squared error by the predicted variance, so the means of
+    the uncertain, hard samples learn least, and those dominate RMSE. At beta = 1 and equal
+    sigmas with rho = 0 the means get the squared error's gradient; the weights take no
+    gradient, so each entry's likelihood optimum (its sigma) is unchanged."""
+    if beta == 0:
+        return jnp.sum(jnp.where(mask, nll, 0.0))
+    area = pred[..., 2] * pred[..., 3] * jnp.sqrt(1.0 - pred[..., 4] ** 2)
+    w = jnp.where(mask, jax.lax.stop_gradient(area) ** beta, 0.0)
+    total, count = jnp.sum(w), jnp.sum(mask).astype(w.dtype)
+    if axis is not None:
+        total, count = jax.lax.psum(total, axis), jax.lax.psum(count, axis)
+    mean_w = jnp.maximum(total, 1e-30) / jnp.maximum(count, 1.0)
+    return jnp.sum(jnp.where(mask, w * nll, 0.0)) / mean_w
+
+
 def maneuver_cross_entropy(out: dict, batch):
     """(summed cross-entropy of the lateral and the longitudinal class, number of real scenes)."""
     lat, lon = maneuver_classes(batch.maneuver)
@@ -78,7 +100,7 @@ def maneuver_cross_entropy(out: dict, batch):
 
 
 def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, weights=None,
-                    maneuver_weight: float = 1.0):
+                    maneuver_weight: float = 1.0, nll_beta: float = 0.0):
     """train_step(state, batch) -> (state, metrics); jitted, donating the state.
 
     The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
@@ -91,14 +113,14 @@ def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, we
 
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight, nll_beta)
         return _apply_gradients(state, tx, ema, sums, jax.tree.map(lambda g: g / sums["count"], grads))
 
     return jax.jit(train_step, donate_argnums=0)
 
 
 def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None, weights=None,
-                            maneuver_weight: float = 1.0):
+                            maneuver_weight: float = 1.0, nll_beta: float = 0.0):
     """The same step with the batch split across the devices of `mesh` (leading axis of every
     batch leaf: one device part each). `model` must be built with the mesh's axis name, so
     that batch norm and dropout see the global batch. The loss sums, valid-step counts and
@@ -110,7 +132,8 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
 
     def local(state, rng, batch):
         batch = jax.tree.map(lambda x: x[0], batch)
-        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight)
+        (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight, nll_beta,
+                                           axis=AXIS)
         sums = {k: (v if k == "batch_stats" else jax.lax.psum(v, AXIS)) for k, v in sums.items()}
         return sums, jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / sums["count"], grads)
 
@@ -126,7 +149,7 @@ def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = 
 
 
 def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, weights=None,
-                    maneuver_weight: float = 1.0):
+                    maneuver_weight: float = 1.0, nll_beta: float = 0.0, axis: str | None = None):
     """(summed loss, sums), and the gradient of the summed loss: sums holds the squared error
     (ft^2) and, for a Gaussian head, the NLL over valid future steps, their count and the new
     batch-norm statistics. With `weights` the squared error weighs each future step by its
@@ -149,7 +172,7 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
             sums["nll"] = total(nll)
             # the step weights balance squared metres, which grow with the horizon; the NLL is
             # in log units and is not reweighed (weighed, the last steps' sigma barely learned)
-            loss = jnp.where(state.step >= nll_from, total(nll), loss)
+            loss = jnp.where(state.step >= nll_from, weighted_nll(nll, pred, mask, nll_beta, axis), loss)
         if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
             sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
             # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds

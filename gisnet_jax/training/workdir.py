@@ -140,7 +140,7 @@ def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res
             "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
             "n_test": res["n"], "data": data_desc,
             **{k: [round(float(v), 4) for v in res[k]]
-               for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m") if k in res},
+               for k in ("nll", "coverage_1sigma", "coverage_2sigma", "rmse_weighted_m", "rmse_labelled_m") if k in res},
             # over the six maneuver modes with --maneuvers on, else of the one prediction
             "minade_m": round(float(res["minade_m"]), 4), "minfde_m": round(float(res["minfde_m"]), 4),
             **({"maneuver_accuracy": res["maneuver_accuracy"]} if "maneuver_accuracy" in res else {}),
