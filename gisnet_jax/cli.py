@@ -6,6 +6,7 @@ import os
 import shlex
 import sys
 
+from gisnet_jax import interrupts
 from gisnet_jax.errors import GisnetError
 
 __all__ = ["run_cli"]
@@ -14,6 +15,7 @@ __all__ = ["run_cli"]
 def run_cli(main, argv=None) -> int:
     """Runs `main(argv)`; library errors print one line and exit 2, Ctrl-C exits 130 with
     the command that resumes."""
+    interrupts.install()
     try:
         main(argv)
     except GisnetError as e:

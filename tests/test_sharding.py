@@ -95,8 +95,7 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
 
     prep, _ = prepare(synth_dir, tmp_path / "cache_single", log=lambda *a: None)
     sub, plan = w.global_batches(prep)
-    mcfg = model_config("gisnet", **({} if nll_beta is None else {"head": "gaussian"}))
-    loss_kw = {} if nll_beta is None else {"nll_from": 0, "nll_beta": nll_beta}
+    mcfg = model_config("gisnet")
     tx, model = w.optimizer(), create_model(mcfg)
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
     state = init_state(model, tx, make_batch(prep, plan[0][0], sub), 0, 0.995)

@@ -330,6 +330,31 @@ def _start_cli(args, cwd=None):
         signal.signal(signal.SIGINT, previous)
 
 
+def test_a_ctrl_c_that_something_swallowed_still_stops_the_run(monkeypatch):
+    """A SIGINT whose KeyboardInterrupt lands in a garbage-collection callback is printed as
+    "Exception ignored" and lost; the recording handler keeps it for the loop's next step."""
+    import os
+    import signal
+
+    from gisnet_jax import interrupts
+
+    monkeypatch.setattr(interrupts, "_pending", False)
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        interrupts.install()
+        interrupts.raise_if_interrupted()  # nothing pending: no exception
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs between bytecodes
+                pass
+        except KeyboardInterrupt:
+            pass  # swallowed, as a gc callback would
+        with pytest.raises(KeyboardInterrupt):
+            interrupts.raise_if_interrupted()
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     import signal
     import time

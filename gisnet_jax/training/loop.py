@@ -27,6 +27,7 @@ from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches
 from gisnet_jax.data.protocol import Prepared
 from gisnet_jax.errors import GisnetError, TrainingDivergedError
 from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_to_m, rmse_table_md
+from gisnet_jax.interrupts import raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
 from gisnet_jax.models.factory import create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
@@ -124,6 +125,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     results = result_record(config, config, "test", res, data_desc)
     results.update(train_steps=trained, best_step=meta["best_step"],
                    seconds=round(time.perf_counter() - t_start, 1))
+    raise_if_interrupted()  # nothing written after a Ctrl-C, even one that something swallowed
     _write_results(workdir, res, results, data_desc)
     _barrier("results")
     return results
@@ -210,6 +212,7 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     window = []
     try:
         while step < run.total:
+            raise_if_interrupted()  # a Ctrl-C that something swallowed (see gisnet_jax/interrupts.py)
             state, m = train_step(state, batches.next(meta))
             step += 1
             window.append(m)
