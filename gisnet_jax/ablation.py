@@ -127,6 +127,13 @@ def _summarise(runs: dict) -> dict:
             if all(key in r for r in rs):
                 a = np.array([r[key] for r in rs])
                 out[v][f"mean_{key}"], out[v][f"std_{key}"] = a.mean(0).round(4).tolist(), a.std(0).round(4).tolist()
+        if all("rmse_m_by_context" in r for r in rs):
+            out[v]["context"] = {}
+            for group in rs[0]["rmse_m_by_context"]:
+                a = np.array([r["rmse_m_by_context"][group]["rmse_m"] for r in rs])
+                out[v]["context"][group] = {"n": rs[0]["rmse_m_by_context"][group]["n"],
+                                            "mean_rmse_m": a.mean(0).round(4).tolist(),
+                                            "std_rmse_m": a.std(0).round(4).tolist()}
         if all("maneuver_accuracy" in r for r in rs):
             for k in ("lateral", "longitudinal"):
                 a = np.array([r["maneuver_accuracy"][k] for r in rs])
@@ -157,6 +164,17 @@ def ablation_markdown(res: dict) -> str:
         for v, x in prob.items():
             lines.append(f"| {v} | " + " | ".join(f"{m:.2f} ± {d:.2f}" for m, d in zip(x["mean_nll"], x["std_nll"]))
                          + " | " + " ".join(f"{c:.0%}" for c in x["mean_coverage_2sigma"]) + " |")
+    ctx = {v: x["context"] for v, x in res["variants"].items() if "context" in x}
+    if ctx:
+        groups = list(next(iter(ctx.values())))
+        n = next(iter(ctx.values()))
+        lines += ["", "By scene context (the neighbours in the sample's grid; a leader: ahead in the target's own "
+                  "lane): RMSE (m) at 1 s / 5 s, mean over seeds:", "",
+                  "| variant | " + " | ".join(f"{g} ({n[g]['n']:,})" for g in groups) + " |",
+                  "| --- |" + " --- |" * len(groups)]
+        for v, c in ctx.items():
+            lines.append(f"| {v} | " + " | ".join(f"{c[g]['mean_rmse_m'][0]:.2f} / {c[g]['mean_rmse_m'][-1]:.2f}"
+                                                 for g in groups) + " |")
     man = {v: x for v, x in res["variants"].items() if "mean_lateral_accuracy" in x}
     if man:
         lines += ["", "Maneuver modes: accuracy of the maneuver head (mean over seeds), and the smallest average "

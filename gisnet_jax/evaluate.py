@@ -14,9 +14,11 @@ import numpy as np
 from gisnet_jax.data.batching import BatchSpec, iterate_batches
 from gisnet_jax.data.protocol import Prepared
 from gisnet_jax.models.gisnet import N_LAT, N_LON, maneuver_classes
+from gisnet_jax.models.social import GRID_ROWS
 
 __all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
-           "nll_ft_to_m", "make_eval_step", "evaluate_split", "maneuver_accuracy", "rmse_table_md"]
+           "nll_ft_to_m", "CONTEXT_GROUPS", "context_groups", "make_eval_step", "evaluate_split", "maneuver_accuracy",
+           "rmse_table_md"]
 
 FT_TO_M = 0.3048
 HORIZONS_S = (1, 2, 3, 4, 5)
@@ -35,6 +37,10 @@ PUBLISHED = {
     "MATS": (0.66, 1.34, 2.08, 2.97, 4.13),
     "GISNet": (0.33, 0.83, 1.42, 2.14, 3.23),
 }
+# the scene contexts of `rmse_m_by_context`: how many neighbours stand in the sample's grid,
+# and whether one of them is a leader (ahead of the target in its own lane)
+CONTEXT_GROUPS = ("no neighbours", "1-2 neighbours", "3+ neighbours", "leader in grid", "no leader in grid")
+
 DISPLAY = {"cv": "CV", "v_lstm": "V-LSTM", "s_lstm": "S-LSTM", "cs_lstm": "CS-LSTM", "nls_lstm": "NLS-LSTM",
            "gisnet": "GISNet"}
 
@@ -72,6 +78,20 @@ def nll_ft_to_m(nll_ft):
     return nll_ft + 2.0 * np.log(FT_TO_M)
 
 
+def context_groups(batch) -> jax.Array:
+    """[B, 5] booleans: which of CONTEXT_GROUPS each scene of the batch belongs to (the
+    neighbours that the batch gives the model; padding scenes belong to none)."""
+    b = batch.hist.shape[0]
+    scene = jnp.where(batch.nbr_mask, batch.nbr_scene, b)
+    per_scene = lambda x: jax.ops.segment_sum(x.astype(jnp.int32), scene, num_segments=b + 1)[:b]
+    n = per_scene(batch.nbr_mask)
+    # cell = 13 * column + row; column 1 is the target's lane, rows above the middle lie ahead
+    ahead = batch.nbr_mask & (batch.nbr_cell // GRID_ROWS == 1) & (batch.nbr_cell % GRID_ROWS > GRID_ROWS // 2)
+    lead = per_scene(ahead) > 0
+    groups = jnp.stack([n == 0, (n >= 1) & (n <= 2), n >= 3, lead, ~lead], -1)
+    return groups & batch.sample_mask[:, None]
+
+
 def make_eval_step(model):
     """eval_step(variables, batch) -> (pred, sums): per-step squared error and count, summed
     minimum average and final displacement errors over the modes; for a Gaussian head also
@@ -89,6 +109,9 @@ def make_eval_step(model):
         err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
         per_step = lambda x: jnp.sum(jnp.where(mask, x, 0.0), 0)
         sums = {"sq": per_step(err), "count": jnp.sum(mask, 0)}
+        groups = context_groups(batch).astype(err.dtype)  # [B, G]
+        sums["sq_context"] = jnp.einsum("bg,bt->gt", groups, jnp.where(mask, err, 0.0))
+        sums["count_context"] = jnp.einsum("bg,bt->gt", groups, mask.astype(err.dtype))
         modes = out["modes"] if isinstance(out, dict) else pred[:, None]
         sums.update(_displacement_sums(modes[..., :2], batch))
         if pred.shape[-1] == 5:
@@ -148,6 +171,11 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
     out = {"rmse_m_per_step": rmse_from_sums(totals.get("sq", np.zeros(25)), cnt), "n": int(cnt[0])}
     out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
     per = lambda k: totals[k] / np.maximum(cnt, 1)
+    if "sq_context" in totals:
+        out["rmse_m_by_context"] = {
+            name: {"n": int(totals["count_context"][g, 0]),
+                   "rmse_m": rmse_from_sums(totals["sq_context"][g], totals["count_context"][g])[list(HORIZON_STEPS)]}
+            for g, name in enumerate(CONTEXT_GROUPS)}
     scenes = max(float(totals.get("scenes", 0.0)), 1.0)
     out["minade_m"] = float(totals.get("ade", 0.0)) / scenes * FT_TO_M
     out["minfde_m"] = float(totals.get("fde", 0.0)) / scenes * FT_TO_M
@@ -201,6 +229,16 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
             for key, label, fmt in (("nll", "NLL", "{:.2f}"), ("coverage_1sigma", "in 1 sigma", "{:.0%}"),
                                     ("coverage_2sigma", "in 2 sigma", "{:.0%}")):
                 extra += f"| {name} | {label} | " + " | ".join(fmt.format(v) for v in r[key]) + " |\n"
+    ctx = [r for r in rows if "rmse_m_by_context" in r]
+    if ctx:  # where the neighbour branches have something to see
+        extra += ("\nRMSE (m) by scene context: the number of neighbours in the sample's grid, and whether one of "
+                  "them is a leader (ahead in the target's own lane):\n\n"
+                  "| model | context | samples | 1 s | 2 s | 3 s | 4 s | 5 s |\n"
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |\n")
+        for r in ctx:
+            name = DISPLAY.get(r["model"], r["model"])
+            for group, g in r["rmse_m_by_context"].items():
+                extra += f"| {name} | {group} | {g['n']:,} | " + " | ".join(f"{v:.2f}" for v in g["rmse_m"]) + " |\n"
     for r in rows:
         if "maneuver_accuracy" not in r:
             continue

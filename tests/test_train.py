@@ -307,6 +307,12 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     assert np.std(v["gisnet-no_info"]["rmse_m_per_seed"], 0).max() > 0  # two seeds, two trained models
     md = (tmp_path / "ablation.md").read_text()
     assert "| gisnet-no_info |" in md and "±" in md
+    ctx = v["gisnet-no_info"]["context"]["3+ neighbours"]  # the seeds' mean, in the table at 1 s / 5 s
+    runs = [json.loads((tmp_path / f"gisnet-no_info-seed{k}" / "results.json").read_text()) for k in (0, 1)]
+    np.testing.assert_allclose(ctx["mean_rmse_m"], np.mean([r["rmse_m_by_context"]["3+ neighbours"]["rmse_m"]
+                                                            for r in runs], 0), atol=1e-4)
+    assert f"| {ctx['mean_rmse_m'][0]:.2f} / {ctx['mean_rmse_m'][-1]:.2f} |" in md
+    assert "3+ neighbours" in (tmp_path / "gisnet-no_info-seed0" / "rmse_table.md").read_text()
     from experiments.ablation import _shard
 
     assert _shard("1/2") == (1, 2)
@@ -399,3 +405,30 @@ def test_bench_writes_its_figures_when_the_reference_cannot_run(tmp_path):
     figures = json.loads(out.read_text())
     assert figures["train_samples_per_s"] > 0 and figures["train_first_step_s"] > 0
     assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures
+
+
+def test_rmse_by_scene_context_partitions_the_samples(prepared):
+    """rmse_m_by_context: the neighbour groups split the samples, so do leader / no leader,
+    each group's RMSE is that of its samples' predictions, and the groups follow the grid cells."""
+    from gisnet_jax.evaluate import CONTEXT_GROUPS, evaluate_split, make_eval_step, rmse_from_predictions
+    from gisnet_jax.models import create_model
+    from gisnet_jax.training import batch_spec
+
+    prep, _ = prepared
+    idx = prep.split_indices("val")
+    res = evaluate_split(make_eval_step(create_model("cv")), {}, prep, idx, batch_spec(prep, 64), collect=True)
+    by = res["rmse_m_by_context"]
+    assert list(by) == list(CONTEXT_GROUPS)
+    ids = res["sample_index"]
+    cnt = prep.nbr_ptr[ids + 1] - prep.nbr_ptr[ids]
+    lead = np.array([np.any((c // 13 == 1) & (c % 13 > 6))
+                     for c in (prep.nbr_cell[prep.nbr_ptr[i]:prep.nbr_ptr[i + 1]] for i in ids)])
+    members = {"no neighbours": cnt == 0, "1-2 neighbours": (cnt >= 1) & (cnt <= 2), "3+ neighbours": cnt >= 3,
+               "leader in grid": lead, "no leader in grid": ~lead}
+    assert sum(by[g]["n"] for g in CONTEXT_GROUPS[:3]) == res["n"] == by["leader in grid"]["n"] + \
+        by["no leader in grid"]["n"]
+    for group, sel in members.items():
+        assert sel.any(), group  # the small synthetic set has scenes of every kind
+        assert by[group]["n"] == sel.sum(), group
+        want = rmse_from_predictions(res["pred"][sel], res["fut"][sel], res["mask"][sel])[[4, 9, 14, 19, 24]]
+        np.testing.assert_allclose(by[group]["rmse_m"], want, rtol=1e-5, err_msg=group)
