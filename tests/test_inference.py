@@ -90,3 +90,22 @@ def test_shape_and_nan_checks_stay_on_without_the_frame_checks(predictor):
         predictor.predict_scene(np.where(np.arange(16)[:, None] == 3, np.nan, hist), check=False)
     with pytest.raises(PredictorInputError, match="two neighbours of one scene in the same cell"):
         predictor.predict_scene(hist, np.concatenate([nbr, nbr]), np.r_[cell, cell], check=False)
+
+
+def test_the_predictor_compiles_with_its_xla_options_and_computes_the_same(predictor, prepared):
+    """The predictor's executables use INFERENCE_COMPILER_OPTIONS (no YNNPACK dot fusions, where
+    this XLA has them), and give the model's own jitted output to float tolerance."""
+    from gisnet_jax.inference import _apply, inference_compiler_options
+
+    if not inference_compiler_options():
+        pytest.skip("this XLA has no YNNPACK fusions to turn off")
+    b = small_batch(prepared[0], 8)
+    n = int(b.nbr_mask.sum())
+    args = (predictor.variables, np.asarray(b.hist), np.asarray(b.nbr_hist), np.asarray(b.nbr_cell),
+            np.where(b.nbr_mask, b.nbr_scene, 0).astype(np.int32), np.array([8, n], np.int32))
+    plain = jax.jit(lambda *a: _apply(predictor.model, *a))
+    if "ynn" not in plain.lower(*args).compile().as_text():
+        pytest.skip("XLA:CPU fuses no dots with YNNPACK on this machine")  # nothing for the options to change
+    assert "ynn" not in predictor._fn.lower(*args).compile().as_text()
+    got = predictor.predict(b.hist, b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n], check=False)
+    np.testing.assert_allclose(got, np.asarray(plain(*args))[:8], rtol=1e-5, atol=1e-4)
