@@ -166,15 +166,14 @@ def ablation_markdown(res: dict) -> str:
                          + " | " + " ".join(f"{c:.0%}" for c in x["mean_coverage_2sigma"]) + " |")
     ctx = {v: x["context"] for v, x in res["variants"].items() if "context" in x}
     if ctx:
-        groups = list(next(iter(ctx.values())))
-        n = next(iter(ctx.values()))
+        first = next(iter(ctx.values()))  # every variant scores the same test samples
         lines += ["", "By scene context (the neighbours in the sample's grid; a leader: ahead in the target's own "
                   "lane): RMSE (m) at 1 s / 5 s, mean over seeds:", "",
-                  "| variant | " + " | ".join(f"{g} ({n[g]['n']:,})" for g in groups) + " |",
-                  "| --- |" + " --- |" * len(groups)]
+                  "| variant | " + " | ".join(f"{g} ({first[g]['n']:,})" for g in first) + " |",
+                  "| --- |" + " --- |" * len(first)]
         for v, c in ctx.items():
             lines.append(f"| {v} | " + " | ".join(f"{c[g]['mean_rmse_m'][0]:.2f} / {c[g]['mean_rmse_m'][-1]:.2f}"
-                                                 for g in groups) + " |")
+                                                 for g in first) + " |")
     man = {v: x for v, x in res["variants"].items() if "mean_lateral_accuracy" in x}
     if man:
         lines += ["", "Maneuver modes: accuracy of the maneuver head (mean over seeds), and the smallest average "

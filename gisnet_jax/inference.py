@@ -58,23 +58,23 @@ def _nbr_bucket(n: int) -> int:
 
 # XLA:CPU options of the predictor's executables, the one place where the project sets any.
 # JAX 0.10's XLA:CPU hands dots to YNNPACK fusions by default. For the predictor's small
-# per-step matmuls XLA's own dot emitter measured faster here (2026-12-16, gisnet, alternating
-# processes: one scene p50 0.68-0.79 against 0.74-0.88 ms, batch 1,024 7,349-8,680 against
-# 6,056-7,316 samples/s; README, Benchmark). Training and evaluation keep JAX's defaults, so
-# that their numbers do not move by rounding.
+# per-step matmuls XLA's own dot emitter measured faster here (2026-12-16, gisnet, calls of
+# both kinds interleaved in one process: batch 1,024 7,807 against 6,995 samples/s, one scene
+# 0.785 against 0.823 ms p50; README, Benchmark). Training and evaluation keep JAX's
+# defaults, so that their numbers do not move by rounding.
 INFERENCE_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 @functools.lru_cache(maxsize=None)
-def inference_compiler_options() -> tuple:
+def inference_compiler_options() -> dict:
     """INFERENCE_COMPILER_OPTIONS as jit's keyword arguments, or none where this XLA lacks the
     options (older versions, without YNNPACK fusions, already use their own dots)."""
     kw = {"compiler_options": INFERENCE_COMPILER_OPTIONS}
     try:
         jax.jit(lambda x: x + 1, **kw).lower(np.zeros(1, np.float32)).compile()
     except Exception:  # no such jit argument or compile option in this version
-        return ()
-    return tuple(kw.items())
+        return {}
+    return kw
 
 
 class Predictor:
@@ -84,7 +84,7 @@ class Predictor:
         self.model, self.model_config = model, model_config
         self.device = jax.devices("cpu")[0]
         self.variables = jax.device_put(variables, self.device)
-        self._fn = jax.jit(functools.partial(_apply, model), **dict(inference_compiler_options()))
+        self._fn = jax.jit(functools.partial(_apply, model), **inference_compiler_options())
         self.compiled_shapes: set = set()
 
     # -- validation ---------------------------------------------------------------------
