@@ -35,6 +35,7 @@ ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "po
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
+NBR_FUSE_INITS = ("lecun", "zero")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
 N_LAT, N_LON = 3, 2
@@ -78,6 +79,10 @@ class ModelConfig:
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"
     branch_norm: bool = False
+    # initial fuse-layer weights of the neighbour branches (x_social, x_info): "lecun" (flax's
+    # default, as every other layer) or "zero", so that a model starts as its x_traj part alone
+    # (v_lstm) and its neighbour branches enter as they learn; not in the paper
+    nbr_fuse_init: str = "lecun"
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
     head: str = "deterministic"
@@ -108,6 +113,10 @@ class ModelConfig:
             raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
         if self.fuse_norm not in FUSE_NORMS:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
+        if self.nbr_fuse_init not in NBR_FUSE_INITS:
+            raise ValueError(f"unknown neighbour fuse init {self.nbr_fuse_init!r}; valid: {', '.join(NBR_FUSE_INITS)}")
+        if self.nbr_fuse_init == "zero" and not self.fuse_dim:
+            raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
         if not 0.0 <= self.nbr_dropout < 1.0:
@@ -187,7 +196,11 @@ class TrajectoryModel(nn.Module):
             # a linear projection of the fused encoding, normalised, then the activation:
             # normalising raw branch outputs (many near-constant LeakyReLU units) made the
             # running statistics of eval mode drift far from the batch statistics of training
-            x = nn.Dense(cfg.fuse_dim, name="fuse")(x)
+            init = nn.initializers.lecun_normal()
+            if cfg.nbr_fuse_init == "zero":  # the rows that x_social and x_info enter by start at zero
+                own = feats[0].shape[-1] if cfg.use_traj else 0
+                init = _zero_rows_after(init, own)
+            x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
         if cfg.fuse_norm == "batch":
             x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=self.axis_name, name="bn")(
                 x, batch.sample_mask)
@@ -220,6 +233,11 @@ class TrajectoryModel(nn.Module):
         best = jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)
         pred = jnp.take_along_axis(modes, best[:, None, None, None], axis=1)[:, 0]
         return {"pred": pred, "modes": modes, "mode_logp": mode_logp, "lat_logp": lat_logp, "lon_logp": lon_logp}
+
+
+def _zero_rows_after(init, rows: int):
+    """`init` with every kernel row from `rows` on set to zero (the same draw for the rest)."""
+    return lambda key, shape, dtype=jnp.float32: init(key, shape, dtype).at[rows:].set(0.0)
 
 
 def neighbour_keep(rng, batch, rate: float) -> Array:

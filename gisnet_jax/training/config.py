@@ -14,7 +14,8 @@ import json
 from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, OUTPUT_KINDS, SOCIAL_KINDS
+from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, NBR_FUSE_INITS, OUTPUT_KINDS,
+                                     SOCIAL_KINDS)
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -44,6 +45,7 @@ class TrainConfig:
     nbr_dropout: float | None = None
     gcn_cell_embed: bool | None = None
     augment: str | None = None
+    nbr_fuse_init: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -126,7 +128,7 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "augment": None, "nbr_fuse_init": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position"}
@@ -185,6 +187,10 @@ ABLATION_FLAGS = (
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
     ("--fuse-norm", "fuse_norm", dict(choices=FUSE_NORMS,
                                       help="normalisation of the fused encoding: batch (paper), layer or none")),
+    ("--nbr-fuse-init", "nbr_fuse_init", dict(choices=NBR_FUSE_INITS, help="initial fuse-layer weights of x_social "
+                                                                           "and x_info: lecun (default) or zero, so "
+                                                                           "that the model starts as v_lstm (not in "
+                                                                           "the paper)")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
     ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, or "
