@@ -288,23 +288,30 @@ def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeyp
         np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-4 * scale, err_msg=jax.tree_util.keystr(path))
 
 
-@pytest.mark.parametrize("name", ["cs_lstm", "gisnet"])
-def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_neighbours(name, prepared):
-    """--nbr-fuse-init zero: the fuse layer's rows of x_social and x_info start at zero, the
-    rest as the default draws them, so the first output ignores the neighbours; a few train
-    steps later the neighbour rows have moved and the neighbours count."""
+@pytest.mark.parametrize("name, init, live", [("cs_lstm", "zero", 32), ("gisnet", "zero", 32),
+                                              ("gisnet", "zero_info", 32 + 80)])
+def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(name, init, live, prepared):
+    """--nbr-fuse-init zero / zero_info: the fuse layer's rows of x_social and x_info (of x_info)
+    start at zero, the rest as the default draws them, so the first output is that of the
+    model without those branches; a few train steps later the rows have moved and count."""
     b = small_batch(prepared[0], 8)
-    model = create_model(model_config(name, nbr_fuse_init="zero"))
+    model = create_model(model_config(name, nbr_fuse_init=init))
     v = _vars(model, b)
     w, w0 = v["params"]["fuse"]["kernel"], _vars(create_model(name), b)["params"]["fuse"]["kernel"]
-    np.testing.assert_array_equal(w[32:], 0.0)  # x_traj's 32 rows come first
-    np.testing.assert_array_equal(w[:32], w0[:32])
-    moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
-    np.testing.assert_array_equal(model.apply(v, b), model.apply(v, moved))
-    tx = make_optimizer(TrainConfig(model=name, nbr_fuse_init="zero", warmup_steps=1), 10)
+    np.testing.assert_array_equal(w[live:], 0.0)  # rows: x_traj (32), x_social (80), x_info (64)
+    np.testing.assert_array_equal(w[:live], w0[:live])
+    if init == "zero":  # nothing from the neighbours reaches the output
+        moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
+        np.testing.assert_array_equal(model.apply(v, b), model.apply(v, moved))
+    else:  # the graph branch is silent: its weights do not reach the output yet
+        moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
+        v_gcn3 = jax.tree.map(lambda x: x, v)
+        v_gcn3["params"]["gcn"] = jax.tree.map(lambda x: 3.0 * x, v["params"]["gcn"])
+        np.testing.assert_array_equal(model.apply(v, b), model.apply(v_gcn3, b))
+    tx = make_optimizer(TrainConfig(model=name, nbr_fuse_init=init, warmup_steps=1), 10)
     step, state = make_train_step(model, tx), init_state(model, tx, b, 0)
     for _ in range(3):  # the warm-up's first step has a learning rate of zero
         state, _ = step(state, b)
-    assert np.abs(np.asarray(state.params["fuse"]["kernel"][32:])).max() > 0
+    assert np.abs(np.asarray(state.params["fuse"]["kernel"][live:])).max() > 0
     v1 = {"params": state.params, "batch_stats": state.batch_stats}
     assert np.abs(np.asarray(model.apply(v1, b)) - np.asarray(model.apply(v1, moved))).max() > 1e-4

@@ -35,7 +35,7 @@ ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "po
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
-NBR_FUSE_INITS = ("lecun", "zero")
+NBR_FUSE_INITS = ("lecun", "zero", "zero_info")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
 N_LAT, N_LON = 3, 2
@@ -79,9 +79,10 @@ class ModelConfig:
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"
     branch_norm: bool = False
-    # initial fuse-layer weights of the neighbour branches (x_social, x_info): "lecun" (flax's
-    # default, as every other layer) or "zero", so that a model starts as its x_traj part alone
-    # (v_lstm) and its neighbour branches enter as they learn; not in the paper
+    # initial fuse-layer weights of the neighbour branches: "lecun" (flax's default, as every
+    # other layer); "zero": those of x_social and x_info start at zero, so that a model starts
+    # as its x_traj part alone (v_lstm); "zero_info": those of x_info alone, so that gisnet
+    # starts as cs_lstm. The branches then enter as they learn. Not in the paper
     nbr_fuse_init: str = "lecun"
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
@@ -115,7 +116,7 @@ class ModelConfig:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
         if self.nbr_fuse_init not in NBR_FUSE_INITS:
             raise ValueError(f"unknown neighbour fuse init {self.nbr_fuse_init!r}; valid: {', '.join(NBR_FUSE_INITS)}")
-        if self.nbr_fuse_init == "zero" and not self.fuse_dim:
+        if self.nbr_fuse_init != "lecun" and not self.fuse_dim:
             raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
@@ -197,9 +198,13 @@ class TrajectoryModel(nn.Module):
             # normalising raw branch outputs (many near-constant LeakyReLU units) made the
             # running statistics of eval mode drift far from the batch statistics of training
             init = nn.initializers.lecun_normal()
-            if cfg.nbr_fuse_init == "zero":  # the rows that x_social and x_info enter by start at zero
-                own = feats[0].shape[-1] if cfg.use_traj else 0
-                init = _zero_rows_after(init, own)
+            silent = 0  # the last rows of the kernel, those of the branches that start at zero
+            if cfg.nbr_fuse_init == "zero":  # x_social and x_info: every branch after x_traj
+                silent = x.shape[-1] - (feats[0].shape[-1] if cfg.use_traj else 0)
+            elif cfg.nbr_fuse_init == "zero_info" and cfg.use_info:  # x_info, the last branch
+                silent = feats[-1].shape[-1]
+            if silent:
+                init = _zero_rows_after(init, x.shape[-1] - silent)
             x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
         if cfg.fuse_norm == "batch":
             x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=self.axis_name, name="bn")(

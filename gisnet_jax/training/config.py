@@ -187,10 +187,11 @@ ABLATION_FLAGS = (
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
     ("--fuse-norm", "fuse_norm", dict(choices=FUSE_NORMS,
                                       help="normalisation of the fused encoding: batch (paper), layer or none")),
-    ("--nbr-fuse-init", "nbr_fuse_init", dict(choices=NBR_FUSE_INITS, help="initial fuse-layer weights of x_social "
-                                                                           "and x_info: lecun (default) or zero, so "
-                                                                           "that the model starts as v_lstm (not in "
-                                                                           "the paper)")),
+    ("--nbr-fuse-init", "nbr_fuse_init", dict(choices=NBR_FUSE_INITS, help="initial fuse-layer weights of the "
+                                                                           "neighbour branches: lecun (default); zero "
+                                                                           "(x_social and x_info: the model starts as "
+                                                                           "v_lstm); zero_info (x_info: gisnet starts "
+                                                                           "as cs_lstm); not in the paper")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
     ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, or "
