@@ -194,9 +194,6 @@ class TrajectoryModel(nn.Module):
             feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
         x = jnp.concatenate(feats, axis=-1)
         if cfg.fuse_dim:
-            # a linear projection of the fused encoding, normalised, then the activation:
-            # normalising raw branch outputs (many near-constant LeakyReLU units) made the
-            # running statistics of eval mode drift far from the batch statistics of training
             init = nn.initializers.lecun_normal()
             silent = 0  # the last rows of the kernel, those of the branches that start at zero
             if cfg.nbr_fuse_init == "zero":  # x_social and x_info: every branch after x_traj
@@ -205,6 +202,9 @@ class TrajectoryModel(nn.Module):
                 silent = feats[-1].shape[-1]
             if silent:
                 init = _zero_rows_after(init, x.shape[-1] - silent)
+            # a linear projection of the fused encoding, normalised, then the activation:
+            # normalising raw branch outputs (many near-constant LeakyReLU units) made the
+            # running statistics of eval mode drift far from the batch statistics of training
             x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
         if cfg.fuse_norm == "batch":
             x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=self.axis_name, name="bn")(
