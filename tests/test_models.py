@@ -300,11 +300,10 @@ def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(n
     w, w0 = v["params"]["fuse"]["kernel"], _vars(create_model(name), b)["params"]["fuse"]["kernel"]
     np.testing.assert_array_equal(w[live:], 0.0)  # rows: x_traj (32), x_social (80), x_info (64)
     np.testing.assert_array_equal(w[:live], w0[:live])
+    moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
     if init == "zero":  # nothing from the neighbours reaches the output
-        moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
         np.testing.assert_array_equal(model.apply(v, b), model.apply(v, moved))
     else:  # the graph branch is silent: its weights do not reach the output yet
-        moved = b._replace(nbr_hist=b.nbr_hist + 5.0)
         v_gcn3 = jax.tree.map(lambda x: x, v)
         v_gcn3["params"]["gcn"] = jax.tree.map(lambda x: 3.0 * x, v["params"]["gcn"])
         np.testing.assert_array_equal(model.apply(v, b), model.apply(v_gcn3, b))
