@@ -2,6 +2,7 @@
 padding changes nothing, the metrics are the ones they claim to be, and a run reports,
 predicts and plots them."""
 
+import dataclasses
 import json
 
 import jax
@@ -168,3 +169,82 @@ def test_maneuver_weight_scales_the_classification_loss_only(prepared):
         np.testing.assert_allclose(moved[3.0][head]["kernel"], 3.0 * g1, rtol=1e-4, atol=1e-8)
     np.testing.assert_allclose(moved[3.0]["decoder"]["out"]["kernel"], moved[1.0]["decoder"]["out"]["kernel"],
                                rtol=1e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("nll_from", [10**6, 0], ids=["mse_phase", "nll_phase"])
+def test_the_likeliest_branch_is_trained_where_it_is_not_the_labelled_one(prepared, nll_from):
+    """`maneuver_branches="labelled_and_likeliest"` adds, per scene whose most likely mode is
+    not its label, that mode's branch's loss: the summed loss and its gradient are those of
+    the labelled branch plus those of the likeliest branch on exactly those scenes."""
+    from gisnet_jax.training import init_state, step_weights
+    from gisnet_jax.training.step import _loss_and_grads
+
+    both, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest")
+    plain, _ = _model(fuse_norm="none", maneuver_branches="labelled")
+    b = small_batch(prepared[0], 8)
+    state = init_state(both, optax.sgd(1.0), b, 0)
+    v = {"params": state.params, "batch_stats": state.batch_stats}
+    best = np.argmax(np.asarray(apply_eval(plain)(v, b)["mode_logp"]), -1).astype(np.int32)
+    labels = np.where(np.arange(8) < 4, best, (best + 1) % N_MODES).astype(np.int32)
+    b = b._replace(maneuver=labels)
+    out = both.apply(v, b, train=True, rngs={"dropout": jax.random.PRNGKey(0)})
+    np.testing.assert_array_equal(out["likeliest_differs"], np.arange(8) >= 4)
+    modes = np.asarray(apply_eval(plain)(v, b)["modes"])
+    np.testing.assert_allclose(out["pred_likeliest"], modes[np.arange(8), best], rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(out["pred"], modes[np.arange(8), labels], rtol=1e-4, atol=1e-3)
+
+    rng, w = jax.random.PRNGKey(1), step_weights(2.0)
+    loss_grads = lambda model, batch: _loss_and_grads(model, state, rng, batch, nll_from, w, maneuver_weight=0.0)
+    (got, _), g_got = loss_grads(both, b)
+    (lab, _), g_lab = loss_grads(plain, b)
+    (lik, _), g_lik = loss_grads(plain, b._replace(maneuver=best, sample_mask=b.sample_mask & (np.arange(8) >= 4)))
+    assert abs(float(lik)) > 1e-3
+    np.testing.assert_allclose(got, lab + lik, rtol=1e-5)
+    close = lambda a, x, y: np.testing.assert_allclose(a, x + y, rtol=1e-3, atol=1e-4 * np.abs(x + y).max() + 1e-6)
+    jax.tree.map(close, g_got, g_lab, g_lik)
+    # where every label is the most likely mode, nothing is added
+    (same, _), _ = loss_grads(both, b._replace(maneuver=best))
+    (ref, _), _ = loss_grads(plain, b._replace(maneuver=best))
+    np.testing.assert_allclose(same, ref, rtol=1e-6)
+
+
+def test_the_likeliest_branch_can_teach_its_means_alone(prepared):
+    """With "labelled_and_likeliest_mean" the likeliest branch's term (NLL phase) has the same
+    value, but only the decoder's mean outputs learn from it: the output layer's sigma and rho
+    columns get the labelled branch's gradient alone, its mean columns both terms'."""
+    from gisnet_jax.training import init_state
+    from gisnet_jax.training.step import _loss_and_grads
+
+    full, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest")
+    means, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest_mean")
+    plain, _ = _model(fuse_norm="none", maneuver_branches="labelled")
+    b = small_batch(prepared[0], 8)
+    state = init_state(full, optax.sgd(1.0), b, 0)
+    v = {"params": state.params, "batch_stats": state.batch_stats}
+    best = np.argmax(np.asarray(apply_eval(plain)(v, b)["mode_logp"]), -1).astype(np.int32)
+    b = b._replace(maneuver=np.where(np.arange(8) < 4, best, (best + 1) % N_MODES).astype(np.int32))
+    loss_grads = lambda model: _loss_and_grads(model, state, jax.random.PRNGKey(1), b, 0, maneuver_weight=0.0)
+    (l_full, _), g_full = loss_grads(full)
+    (l_means, _), g_means = loss_grads(means)
+    (l_lab, _), g_lab = loss_grads(plain)
+    np.testing.assert_allclose(l_means, l_full, rtol=1e-6)
+    out = lambda g: np.asarray(g["decoder"]["out"]["kernel"])
+    np.testing.assert_allclose(out(g_means)[:, 2:], out(g_lab)[:, 2:], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(out(g_means)[:, :2], out(g_full)[:, :2], rtol=1e-4, atol=1e-4 * np.abs(out(g_full)).max())
+    assert np.abs(out(g_full)[:, 2:] - out(g_lab)[:, 2:]).max() > 1e-4 * np.abs(out(g_lab)[:, 2:]).max()
+
+
+def test_the_likeliest_mode_default_names_new_maneuver_runs_only():
+    from gisnet_jax.models.factory import config_from_dict
+
+    assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest_mean"
+    # one decoder: the field is recorded as "labelled" whatever is asked, and names do not move
+    assert model_config("gisnet", maneuver_branches="labelled_and_likeliest").maneuver_branches == "labelled"
+    assert TrainConfig().run_name() == "gisnet-809eacfa"  # README's default run
+    # a maneuver run at the new default cannot meet one trained on the labelled branch alone
+    man = dict(head="gaussian", maneuvers=True)
+    assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest_mean").run_name()
+    assert TrainConfig(**man).run_name() != TrainConfig(**man, maneuver_branches="labelled").run_name()
+    # an old maneuver workdir, saved before the field existed, is rebuilt as CS-LSTM(M) trained
+    old = {k: v for k, v in dataclasses.asdict(model_config("gisnet", **man)).items() if k != "maneuver_branches"}
+    assert config_from_dict(old).maneuver_branches == "labelled"

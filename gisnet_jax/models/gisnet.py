@@ -27,7 +27,7 @@ from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial,
 Array = jax.Array
 
 __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
-           "mirror_batch", "mirror_output"]
+           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
@@ -36,6 +36,7 @@ FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
 NBR_FUSE_INITS = ("lecun", "zero", "zero_info")
+MANEUVER_BRANCHES = ("labelled", "labelled_and_likeliest", "labelled_and_likeliest_mean")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
 N_LAT, N_LON = 3, 2
@@ -90,6 +91,15 @@ class ModelConfig:
     # CS-LSTM(M): a maneuver head (3 lateral, 2 longitudinal classes) from the fused encoding
     # and a decoder conditioned on the maneuver's one-hot codes; needs the Gaussian head
     maneuvers: bool = False
+    # with maneuvers, the decoder branches that training feeds: "labelled" (CS-LSTM(M)): the
+    # labelled maneuver's alone; "labelled_and_likeliest": also the branch that evaluation
+    # would pick (the most likely mode under the head's current probabilities) where that is
+    # another, so that a branch learns the samples it will be chosen for;
+    # "labelled_and_likeliest_mean" (default): the same, but that branch's sigma and rho take
+    # no gradient from those samples (its means learn them, its ellipses do not). Not in
+    # CS-LSTM (README, Models). Without maneuvers the one decoder learns every sample, which
+    # is recorded as "labelled"
+    maneuver_branches: str = "labelled_and_likeliest_mean"
     # in training, each neighbour is hidden from the social and graph branches with this
     # probability (a regulariser: the scene context cannot be memorised as a whole); the draw
     # depends on the sample and the cell, not on where the batch put the neighbour
@@ -122,6 +132,11 @@ class ModelConfig:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
         if not 0.0 <= self.nbr_dropout < 1.0:
             raise ValueError(f"neighbour dropout {self.nbr_dropout} must be in [0, 1)")
+        if self.maneuver_branches not in MANEUVER_BRANCHES:
+            raise ValueError(f"unknown maneuver branches {self.maneuver_branches!r}; valid: "
+                             f"{', '.join(MANEUVER_BRANCHES)}")
+        if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
+            object.__setattr__(self, "maneuver_branches", "labelled")
         if self.maneuvers and self.head != "gaussian":
             raise ValueError("maneuvers need the Gaussian head (--head gaussian)")
         if not (self.use_traj or self.social != "none" or self.use_info):
@@ -224,12 +239,20 @@ class TrajectoryModel(nn.Module):
         lat_logp = jax.nn.log_softmax(nn.Dense(N_LAT, name="lat_head")(x))
         lon_logp = jax.nn.log_softmax(nn.Dense(N_LON, name="lon_head")(x))
         codes = mode_codes(x.dtype)
-        if train:  # the labelled maneuver's branch only, as CS-LSTM trains
-            pred = future(decoder(x, codes[batch.maneuver]), cv)
+        if train:  # the labelled maneuver's branch, as CS-LSTM trains
+            extra = {}
+            if cfg.maneuver_branches == "labelled":
+                pred = future(decoder(x, codes[batch.maneuver]), cv)
+            else:  # and the most likely mode's, in one decoder pass; the choice takes no gradient
+                likeliest = (jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)).astype(batch.maneuver.dtype)
+                twice = lambda a: None if a is None else jnp.concatenate([a, a])
+                both = future(decoder(twice(x), codes[jnp.concatenate([batch.maneuver, likeliest])]), twice(cv))
+                pred = both[:b]
+                extra = {"pred_likeliest": mirror_output(both[b:], flip), "likeliest_differs": likeliest != batch.maneuver}
             if flip is not None:  # back to the scene as it was: left and right lane changes swap back
                 pred, lat_logp = mirror_output(pred, flip), jnp.where(flip[:, None], lat_logp[:, _MIRROR_LAT],
                                                                           lat_logp)
-            return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp}
+            return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp, **extra}
         # every branch: the six modes stacked along the batch axis, mode-major
         rep = lambda a: None if a is None else jnp.tile(a, (N_MODES,) + (1,) * (a.ndim - 1))
         modes = future(decoder(rep(x), jnp.repeat(codes, b, axis=0)), rep(cv))

@@ -14,8 +14,8 @@ import json
 from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, NBR_FUSE_INITS, OUTPUT_KINDS,
-                                     SOCIAL_KINDS)
+from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_FUSE_INITS,
+                                     OUTPUT_KINDS, SOCIAL_KINDS)
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -46,6 +46,7 @@ class TrainConfig:
     gcn_cell_embed: bool | None = None
     augment: str | None = None
     nbr_fuse_init: str | None = None
+    maneuver_branches: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -128,10 +129,11 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "nbr_fuse_init": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "augment": None, "nbr_fuse_init": None, "maneuver_branches": None,
+            "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
-_MODEL_DEFAULT_WAS = {"enc_input": "position"}
+_MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled"}
 
 
 def build_model(config: TrainConfig):
@@ -209,6 +211,11 @@ ABLATION_FLAGS = (
                                                          "with probability 1/2 (not in the paper; default none)")),
     ("--maneuvers", "maneuvers", dict(_ON_OFF, help="with --head gaussian: CS-LSTM(M)'s maneuver head (3 lateral, 2 "
                                                     "longitudinal classes) and a decoder branch per maneuver")),
+    ("--maneuver-branches", "maneuver_branches",
+     dict(choices=MANEUVER_BRANCHES, help="with --maneuvers on: the decoder branches that training feeds: the "
+                                          "labelled maneuver's (CS-LSTM(M)), or also the most likely mode's "
+                                          "where that is another (not in CS-LSTM); with _mean (default) only "
+                                          "that mode's means learn from it")),
 )
 
 DATA_FLAGS = (
