@@ -237,13 +237,13 @@ def test_the_likeliest_branch_can_teach_its_means_alone(prepared):
 def test_the_likeliest_mode_default_names_new_maneuver_runs_only():
     from gisnet_jax.models.factory import config_from_dict
 
-    assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest_mean"
+    assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest"
     # one decoder: the field is recorded as "labelled" whatever is asked, and names do not move
     assert model_config("gisnet", maneuver_branches="labelled_and_likeliest").maneuver_branches == "labelled"
     assert TrainConfig().run_name() == "gisnet-809eacfa"  # README's default run
     # a maneuver run at the new default cannot meet one trained on the labelled branch alone
     man = dict(head="gaussian", maneuvers=True)
-    assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest_mean").run_name()
+    assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest").run_name()
     assert TrainConfig(**man).run_name() != TrainConfig(**man, maneuver_branches="labelled").run_name()
     # an old maneuver workdir, saved before the field existed, is rebuilt as CS-LSTM(M) trained
     old = {k: v for k, v in dataclasses.asdict(model_config("gisnet", **man)).items() if k != "maneuver_branches"}

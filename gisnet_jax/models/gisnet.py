@@ -92,14 +92,14 @@ class ModelConfig:
     # and a decoder conditioned on the maneuver's one-hot codes; needs the Gaussian head
     maneuvers: bool = False
     # with maneuvers, the decoder branches that training feeds: "labelled" (CS-LSTM(M)): the
-    # labelled maneuver's alone; "labelled_and_likeliest": also the branch that evaluation
-    # would pick (the most likely mode under the head's current probabilities) where that is
-    # another, so that a branch learns the samples it will be chosen for;
-    # "labelled_and_likeliest_mean" (default): the same, but that branch's sigma and rho take
-    # no gradient from those samples (its means learn them, its ellipses do not). Not in
+    # labelled maneuver's alone; "labelled_and_likeliest" (default): also the branch that
+    # evaluation would pick (the most likely mode under the head's current probabilities)
+    # where that is another, so that a branch learns the samples it will be chosen for;
+    # "labelled_and_likeliest_mean": the same, but that branch's sigma and rho take no
+    # gradient from those samples (its means learn them, its ellipses do not). Not in
     # CS-LSTM (README, Models). Without maneuvers the one decoder learns every sample, which
     # is recorded as "labelled"
-    maneuver_branches: str = "labelled_and_likeliest_mean"
+    maneuver_branches: str = "labelled_and_likeliest"
     # in training, each neighbour is hidden from the social and graph branches with this
     # probability (a regulariser: the scene context cannot be memorised as a whole); the draw
     # depends on the sample and the cell, not on where the batch put the neighbour

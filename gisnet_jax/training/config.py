@@ -214,7 +214,7 @@ ABLATION_FLAGS = (
     ("--maneuver-branches", "maneuver_branches",
      dict(choices=MANEUVER_BRANCHES, help="with --maneuvers on: the decoder branches that training feeds: the "
                                           "labelled maneuver's (CS-LSTM(M)), or also the most likely mode's "
-                                          "where that is another (not in CS-LSTM); with _mean (default) only "
+                                          "where that is another (default; not in CS-LSTM); with _mean only "
                                           "that mode's means learn from it")),
 )
 
