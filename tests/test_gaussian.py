@@ -92,6 +92,7 @@ def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
         np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-5)
     recs = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     assert [r["phase"] for r in recs if r["step"] in (10, 20, 30)] == ["mse", "nll", "nll"]
+    assert a["best_step"] in (20, 30)  # never the MSE phase's checkpoint: its sigma is untrained
     assert all("val_nll_m" in r for r in recs if "val_rmse_m" in r)
 
     pred, bt, n, dist = predicted_distribution(tmp_path / "a", synth_dir, tmp_path / "c")
@@ -173,3 +174,19 @@ def test_beta_nll_changes_the_step_but_not_the_reported_nll(prepared):
     (s0, m0), (s1, m1) = run(0.0), run(1.0)
     assert float(m1["nll"]) == pytest.approx(float(m0["nll"]), rel=1e-6)
     assert max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree.leaves(s0.params), jax.tree.leaves(s1.params))) > 1e-6
+
+
+def test_an_mse_phase_checkpoint_is_never_the_best():
+    """With a Gaussian head the best checkpoint is picked among the NLL phase's evaluations:
+    an earlier, lower RMSE neither wins nor starts the early-stopping count."""
+    from gisnet_jax.training.loop import _judge, _may_be_best
+
+    meta = {"best_val": None, "best_step": None, "bad_evals": 0, "stopped": False, "nll_from": 750}
+    for step, rmse in ((600, 1.0), (750, 1.0)):
+        assert _judge(meta, [rmse], step, 1, _may_be_best(meta, step, 1500)) == (False, False)
+    assert meta["best_step"] is None and meta["bad_evals"] == 0
+    assert _judge(meta, [2.0], 900, 1, _may_be_best(meta, 900, 1500)) == (True, False)
+    assert meta["best_step"] == 900
+    assert _judge(meta, [2.5], 1050, 1, _may_be_best(meta, 1050, 1500)) == (False, True)
+    # deterministic models, and a run that never reaches the NLL, keep every evaluation
+    assert _may_be_best({"nll_from": None}, 150, 1500) and _may_be_best({"nll_from": 2000}, 150, 1500)

@@ -226,7 +226,7 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
             stop = False
             if evaluate:
                 state, val = validator(state, step)
-                improved, stop = _judge(meta, val["rmse_m"], step, cfg.patience)
+                improved, stop = _judge(meta, val["rmse_m"], step, cfg.patience, _may_be_best(meta, step, run.total))
                 rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]],
                            val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4))
                 if "nll" in val:
@@ -311,8 +311,19 @@ def _summarise(run: Run, window: list, step: int, meta: dict, out: "_Progress") 
     return rec
 
 
-def _judge(meta: dict, val, step: int, patience: int) -> tuple[bool, bool]:
-    """Updates meta with the validation result: (improved, stop early)."""
+def _may_be_best(meta: dict, step: int, total: int) -> bool:
+    """Whether the parameters after `step` may become the best checkpoint: with a Gaussian
+    head only once the NLL has trained them (an MSE-phase checkpoint's sigma and rho are
+    untrained), unless the run never reaches the NLL phase."""
+    nll_from = meta.get("nll_from")
+    return nll_from is None or nll_from >= total or step > nll_from
+
+
+def _judge(meta: dict, val, step: int, patience: int, candidate: bool = True) -> tuple[bool, bool]:
+    """Updates meta with the validation result: (improved, stop early). An evaluation that
+    is not a `candidate` neither improves nor counts towards early stopping."""
+    if not candidate:
+        return False, False
     v = float(np.mean(val))
     improved = meta["best_val"] is None or v < meta["best_val"]
     if improved:
