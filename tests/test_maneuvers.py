@@ -171,22 +171,32 @@ def test_maneuver_weight_scales_the_classification_loss_only(prepared):
                                rtol=1e-5, atol=1e-8)
 
 
+def _half_mislabelled(prepared, model):
+    """(state, variables, batch, likeliest): a batch of 8 scenes whose first 4 labels are
+    their most likely mode under `model`'s initial parameters and whose last 4 are not."""
+    from gisnet_jax.training import init_state
+
+    plain, _ = _model(fuse_norm="none", maneuver_branches="labelled")
+    b = small_batch(prepared[0], 8)
+    state = init_state(model, optax.sgd(1.0), b, 0)
+    v = {"params": state.params, "batch_stats": state.batch_stats}
+    best = np.argmax(np.asarray(apply_eval(plain)(v, b)["mode_logp"]), -1).astype(np.int32)
+    b = b._replace(maneuver=np.where(np.arange(8) < 4, best, (best + 1) % N_MODES).astype(np.int32))
+    return state, v, b, best
+
+
 @pytest.mark.parametrize("nll_from", [10**6, 0], ids=["mse_phase", "nll_phase"])
 def test_the_likeliest_branch_is_trained_where_it_is_not_the_labelled_one(prepared, nll_from):
     """`maneuver_branches="labelled_and_likeliest"` adds, per scene whose most likely mode is
     not its label, that mode's branch's loss: the summed loss and its gradient are those of
     the labelled branch plus those of the likeliest branch on exactly those scenes."""
-    from gisnet_jax.training import init_state, step_weights
+    from gisnet_jax.training import step_weights
     from gisnet_jax.training.step import _loss_and_grads
 
     both, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest")
     plain, _ = _model(fuse_norm="none", maneuver_branches="labelled")
-    b = small_batch(prepared[0], 8)
-    state = init_state(both, optax.sgd(1.0), b, 0)
-    v = {"params": state.params, "batch_stats": state.batch_stats}
-    best = np.argmax(np.asarray(apply_eval(plain)(v, b)["mode_logp"]), -1).astype(np.int32)
-    labels = np.where(np.arange(8) < 4, best, (best + 1) % N_MODES).astype(np.int32)
-    b = b._replace(maneuver=labels)
+    state, v, b, best = _half_mislabelled(prepared, both)
+    labels = np.asarray(b.maneuver)
     out = both.apply(v, b, train=True, rngs={"dropout": jax.random.PRNGKey(0)})
     np.testing.assert_array_equal(out["likeliest_differs"], np.arange(8) >= 4)
     modes = np.asarray(apply_eval(plain)(v, b)["modes"])
@@ -212,17 +222,12 @@ def test_the_likeliest_branch_can_teach_its_means_alone(prepared):
     """With "labelled_and_likeliest_mean" the likeliest branch's term (NLL phase) has the same
     value, but only the decoder's mean outputs learn from it: the output layer's sigma and rho
     columns get the labelled branch's gradient alone, its mean columns both terms'."""
-    from gisnet_jax.training import init_state
     from gisnet_jax.training.step import _loss_and_grads
 
     full, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest")
     means, _ = _model(fuse_norm="none", maneuver_branches="labelled_and_likeliest_mean")
     plain, _ = _model(fuse_norm="none", maneuver_branches="labelled")
-    b = small_batch(prepared[0], 8)
-    state = init_state(full, optax.sgd(1.0), b, 0)
-    v = {"params": state.params, "batch_stats": state.batch_stats}
-    best = np.argmax(np.asarray(apply_eval(plain)(v, b)["mode_logp"]), -1).astype(np.int32)
-    b = b._replace(maneuver=np.where(np.arange(8) < 4, best, (best + 1) % N_MODES).astype(np.int32))
+    state, _, b, _ = _half_mislabelled(prepared, full)
     loss_grads = lambda model: _loss_and_grads(model, state, jax.random.PRNGKey(1), b, 0, maneuver_weight=0.0)
     (l_full, _), g_full = loss_grads(full)
     (l_means, _), g_means = loss_grads(means)
