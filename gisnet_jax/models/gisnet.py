@@ -165,7 +165,9 @@ class TrajectoryModel(nn.Module):
     With maneuvers, a dict: "lat_logp" [B, 3] and "lon_logp" [B, 2] (log-probabilities), and
     "pred" [B, 25, 5]: in training the branch of the labelled maneuver (`batch.maneuver`), in
     evaluation that of the most likely mode; in evaluation also "modes" [B, 6, 25, 5] and
-    "mode_logp" [B, 6], every branch and its log-probability."""
+    "mode_logp" [B, 6], every branch and its log-probability. In training with
+    `maneuver_branches` other than "labelled" also "pred_likeliest" [B, 25, 5], the most likely
+    mode's branch (with "_mean", its sigma and rho gradient-free), and "likeliest_differs" [B]."""
 
     config: ModelConfig
     # the mesh axis the batch is split over (under shard_map), or None on one device: batch
@@ -247,8 +249,10 @@ class TrajectoryModel(nn.Module):
                 likeliest = (jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)).astype(batch.maneuver.dtype)
                 twice = lambda a: None if a is None else jnp.concatenate([a, a])
                 both = future(decoder(twice(x), codes[jnp.concatenate([batch.maneuver, likeliest])]), twice(cv))
-                pred = both[:b]
-                extra = {"pred_likeliest": mirror_output(both[b:], flip), "likeliest_differs": likeliest != batch.maneuver}
+                pred, other = both[:b], both[b:]
+                if cfg.maneuver_branches == "labelled_and_likeliest_mean":  # its means alone learn from it
+                    other = jnp.concatenate([other[..., :2], jax.lax.stop_gradient(other[..., 2:])], axis=-1)
+                extra = {"pred_likeliest": mirror_output(other, flip), "likeliest_differs": likeliest != batch.maneuver}
             if flip is not None:  # back to the scene as it was: left and right lane changes swap back
                 pred, lat_logp = mirror_output(pred, flip), jnp.where(flip[:, None], lat_logp[:, _MIRROR_LAT],
                                                                           lat_logp)

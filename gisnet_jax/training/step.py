@@ -161,12 +161,13 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
         pred = out["pred"] if isinstance(out, dict) else out
         mask = batch.fut_mask & batch.sample_mask[:, None]
         total = lambda x: jnp.sum(jnp.where(mask, x, 0.0))
-        se = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
-        sse = total(se)
+        sq_err = lambda p: jnp.sum((p[..., :2] - batch.fut) ** 2, -1)  # of the (mean) positions
+        sse = total(sq_err(pred))
         sums = {"sse": sse, "count": jnp.maximum(jnp.sum(mask), 1).astype(sse.dtype),
                 "batch_stats": updates.get("batch_stats", state.batch_stats)}
 
-        def phase_loss(pred, se, mask):  # the summed loss of the current phase over `mask`
+        def phase_loss(pred, mask):  # the summed loss of the current phase over `mask`
+            se = sq_err(pred)
             w = se if weights is None else weights * se
             loss = jnp.sum(jnp.where(mask, w, 0.0))
             if nll_from is None:
@@ -176,16 +177,12 @@ def _loss_and_grads(model, state: TrainState, rng, batch, nll_from: int | None, 
             # in log units and is not reweighed (weighed, the last steps' sigma barely learned)
             return jnp.where(state.step >= nll_from, weighted_nll(nll, pred, mask, nll_beta, axis), loss), nll
 
-        loss, nll = phase_loss(pred, se, mask)
+        loss, nll = phase_loss(pred, mask)
         if nll is not None:
             sums["nll"] = total(nll)
         if isinstance(out, dict) and "pred_likeliest" in out:
             # the most likely mode's branch too, on the samples where it is not the labelled one
-            other = out["pred_likeliest"]
-            if model.config.maneuver_branches == "labelled_and_likeliest_mean":  # its means alone learn them
-                other = jnp.concatenate([other[..., :2], jax.lax.stop_gradient(other[..., 2:])], axis=-1)
-            loss = loss + phase_loss(other, jnp.sum((other[..., :2] - batch.fut) ** 2, -1),
-                                     mask & out["likeliest_differs"][:, None])[0]
+            loss = loss + phase_loss(out["pred_likeliest"], mask & out["likeliest_differs"][:, None])[0]
         if isinstance(out, dict):  # maneuvers: the classification loss, in both phases
             sums["maneuver_ce"], sums["scenes"] = maneuver_cross_entropy(out, batch)
             # per scene it weighs as much as the mean loss of one future step (CS-LSTM adds
