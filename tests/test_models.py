@@ -288,6 +288,32 @@ def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeyp
         np.testing.assert_allclose(g, r, rtol=1e-3, atol=1e-4 * scale, err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.parametrize("name", ["cs_lstm", "gisnet"])
+def test_a_separate_neighbour_encoder_is_the_shared_one_with_its_own_weights(name, prepared):
+    """--nbr-encoder separate: the neighbours' histories go through an LSTM of their own. Given
+    the target encoder's weights it is the paper's shared encoder, to the bit; its own weights
+    reach the output through the neighbours only, and the target's encoder takes no gradient
+    from the neighbour branches in cs_lstm."""
+    b = small_batch(prepared[0], 8)
+    shared, separate = create_model(name), create_model(model_config(name, nbr_encoder="separate"))
+    v = _vars(separate, b)
+    p = v["params"]
+    assert jax.tree.map(jnp.shape, p["nbr_encoder"]) == jax.tree.map(jnp.shape, p["encoder"])
+    tied = {**v, "params": {**p, "nbr_encoder": p["encoder"]}}
+    np.testing.assert_array_equal(separate.apply(tied, b), shared.apply(tied, b))
+    other = {**v, "params": {**p, "nbr_encoder": jax.tree.map(lambda x: 2.0 * x, p["nbr_encoder"])}}
+    assert np.abs(np.asarray(separate.apply(v, b)) - np.asarray(separate.apply(other, b))).max() > 1e-4
+    no_nbrs = b._replace(nbr_mask=jnp.zeros_like(b.nbr_mask))
+    np.testing.assert_array_equal(separate.apply(v, no_nbrs), separate.apply(other, no_nbrs))
+    if name == "cs_lstm":  # with x_traj cut, the target's encoder reaches nothing; shared, it feeds the grid
+        def grad_norm(model):
+            cut = {**p, "x_traj": jax.tree.map(jnp.zeros_like, p["x_traj"])}
+            loss = lambda enc: jnp.sum(model.apply({**v, "params": {**cut, "encoder": enc}}, b) ** 2)
+            return max(float(jnp.abs(x).max()) for x in jax.tree.leaves(jax.grad(loss)(p["encoder"])))
+        assert grad_norm(separate) == 0.0
+        assert grad_norm(shared) > 0.0
+
+
 @pytest.mark.parametrize("name, init, live", [("cs_lstm", "zero", 32), ("gisnet", "zero", 32),
                                               ("gisnet", "zero_info", 32 + 80)])
 def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(name, init, live, prepared):

@@ -27,7 +27,7 @@ from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial,
 Array = jax.Array
 
 __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
-           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES"]
+           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual")
@@ -36,6 +36,7 @@ FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
 NBR_FUSE_INITS = ("lecun", "zero", "zero_info")
+NBR_ENCODERS = ("shared", "separate")
 MANEUVER_BRANCHES = ("labelled", "labelled_and_likeliest", "labelled_and_likeliest_mean")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
@@ -85,6 +86,10 @@ class ModelConfig:
     # as its x_traj part alone (v_lstm); "zero_info": those of x_info alone, so that gisnet
     # starts as cs_lstm. The branches then enter as they learn. Not in the paper
     nbr_fuse_init: str = "lecun"
+    # the LSTM that encodes the neighbours' histories: "shared" (paper) with the target's, or a
+    # "separate" one of the same size, so that x_traj's encoder is trained by the target's own
+    # path alone, as in v_lstm (not in the paper)
+    nbr_encoder: str = "shared"
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
     head: str = "deterministic"
@@ -126,6 +131,8 @@ class ModelConfig:
             raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
         if self.nbr_fuse_init not in NBR_FUSE_INITS:
             raise ValueError(f"unknown neighbour fuse init {self.nbr_fuse_init!r}; valid: {', '.join(NBR_FUSE_INITS)}")
+        if self.nbr_encoder not in NBR_ENCODERS:
+            raise ValueError(f"unknown neighbour encoder {self.nbr_encoder!r}; valid: {', '.join(NBR_ENCODERS)}")
         if self.nbr_fuse_init != "lecun" and not self.fuse_dim:
             raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
@@ -187,7 +194,11 @@ class TrajectoryModel(nn.Module):
             batch = mirror_batch(batch, flip)
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
-        if cfg.needs_neighbours:
+        if cfg.needs_neighbours and cfg.nbr_encoder == "separate":
+            inp = encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input, batch.nbr_scene)
+            target_enc = encoder(inp[:b])
+            nbr_enc = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")(inp[b:])
+        elif cfg.needs_neighbours:
             # one pass of the shared LSTM over targets and the neighbour budget together
             enc = encoder(encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input,
                                         batch.nbr_scene))

@@ -14,8 +14,8 @@ import json
 from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_FUSE_INITS,
-                                     OUTPUT_KINDS, SOCIAL_KINDS)
+from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_ENCODERS,
+                                     NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -47,6 +47,7 @@ class TrainConfig:
     augment: str | None = None
     nbr_fuse_init: str | None = None
     maneuver_branches: str | None = None
+    nbr_encoder: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -129,7 +130,7 @@ class TrainConfig:
 
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
-            "augment": None, "nbr_fuse_init": None, "maneuver_branches": None,
+            "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
             "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
@@ -194,6 +195,9 @@ ABLATION_FLAGS = (
                                                                            "(x_social and x_info: the model starts as "
                                                                            "v_lstm); zero_info (x_info: gisnet starts "
                                                                            "as cs_lstm); not in the paper")),
+    ("--nbr-encoder", "nbr_encoder", dict(choices=NBR_ENCODERS, help="the LSTM of the neighbours' histories: "
+                                                                     "shared with the target's (paper, default) or a "
+                                                                     "separate one of the same size (not in the paper)")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
     ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, or "
