@@ -39,7 +39,7 @@ def test_the_optimizer_steps_with_the_scheduled_rate(prepared):
     """Adam's first update is lr * sign(grad) (to its epsilon): with warm-up it is 0 at step 0."""
     b = small_batch(prepared[0], 8)
     model = create_model(model_config("v_lstm", dropout=0.0, fuse_norm="none"))
-    for warmup, expect in ((0, 1e-3), (10, 0.0)):
+    for warmup, expect in ((0, TrainConfig().lr), (10, 0.0)):
         cfg = TrainConfig(schedule="cosine", warmup_steps=warmup, clip_norm=1e9)
         tx = make_optimizer(cfg, 100)
         state = init_state(model, tx, b, 0)
@@ -302,3 +302,39 @@ def test_a_workdir_from_before_the_default_changed_resumes_with_the_old_value_gi
     assert wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position")) == "resume"
     with pytest.raises(ConfigMismatchError, match="--enc-input: None there, 'position_velocity' now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position_velocity"))
+
+
+def test_the_silent_graph_branch_and_the_higher_rate_are_the_default_and_name_new_runs():
+    from gisnet_jax.ablation import VARIANTS
+    from gisnet_jax.models.factory import config_from_dict
+
+    assert TrainConfig().lr == 4e-3  # docs/recipe.md, section 13
+    assert model_config("gisnet").nbr_fuse_init == "zero_info"  # section 12
+    # without x_info there is nothing to silence: recorded as the plain init, names unmoved by it
+    for name in ("cs_lstm", "v_lstm"):
+        assert model_config(name).nbr_fuse_init == "lecun"
+        assert model_config(name, nbr_fuse_init="zero_info") == model_config(name)
+    assert TrainConfig().run_name() == TrainConfig(nbr_fuse_init="zero_info").run_name()
+    assert TrainConfig().run_name() != TrainConfig(nbr_fuse_init="lecun").run_name()
+    # an old workdir's model, saved before the field existed, is rebuilt with the plain init
+    old_model = {k: v for k, v in dataclasses.asdict(model_config("gisnet")).items() if k != "nbr_fuse_init"}
+    assert config_from_dict(old_model).nbr_fuse_init == "lecun"
+    paper = VARIANTS["gisnet-paper_recipe"][1]
+    assert paper["lr"] == 1e-3 and paper["nbr_fuse_init"] == "lecun" and paper["schedule"] == "constant"
+
+
+def test_a_workdir_whose_switch_became_the_default_resumes_without_it(tmp_path):
+    """A run given --nbr-fuse-init zero_info before that was the default is the run that the
+    plain command now names: the same model, so it resumes; another model is still refused."""
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.errors import ConfigMismatchError
+
+    given = TrainConfig(nbr_fuse_init="zero_info")
+    (tmp_path / "config.json").write_text(json.dumps({"config": given.to_dict(),
+                                                      "model_config": dataclasses.asdict(model_config("gisnet"))}))
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig()) == "resume"
+    assert wdmod.check_workdir_config(tmp_path, given) == "resume"
+    with pytest.raises(ConfigMismatchError, match="--nbr-fuse-init: 'zero_info' there, 'lecun' now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_fuse_init="lecun"))
+    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(lr=1e-3))

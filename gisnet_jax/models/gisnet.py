@@ -81,11 +81,12 @@ class ModelConfig:
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"
     branch_norm: bool = False
-    # initial fuse-layer weights of the neighbour branches: "lecun" (flax's default, as every
-    # other layer); "zero": those of x_social and x_info start at zero, so that a model starts
-    # as its x_traj part alone (v_lstm); "zero_info": those of x_info alone, so that gisnet
-    # starts as cs_lstm. The branches then enter as they learn. Not in the paper
-    nbr_fuse_init: str = "lecun"
+    # initial fuse-layer weights of the neighbour branches: "zero_info" (default): those of
+    # x_info start at zero, so that gisnet starts as cs_lstm (docs/recipe.md, section 12);
+    # "zero": those of x_social and x_info, so that a model starts as its x_traj part alone
+    # (v_lstm); "lecun": flax's default, as every other layer (the paper's). The silent
+    # branches enter as they learn. Without x_info, "zero_info" is "lecun" and recorded so
+    nbr_fuse_init: str = "zero_info"
     # the LSTM that encodes the neighbours' histories: "shared" (paper) with the target's, or a
     # "separate" one of the same size, so that x_traj's encoder is trained by the target's own
     # path alone, as in v_lstm (not in the paper)
@@ -142,6 +143,8 @@ class ModelConfig:
         if self.maneuver_branches not in MANEUVER_BRANCHES:
             raise ValueError(f"unknown maneuver branches {self.maneuver_branches!r}; valid: "
                              f"{', '.join(MANEUVER_BRANCHES)}")
+        if self.nbr_fuse_init == "zero_info" and not self.use_info:  # nothing to silence
+            object.__setattr__(self, "nbr_fuse_init", "lecun")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
             object.__setattr__(self, "maneuver_branches", "labelled")
         if self.maneuvers and self.head != "gaussian":

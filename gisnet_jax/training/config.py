@@ -58,7 +58,8 @@ class TrainConfig:
     merge_us101_lanes: bool = True
     # optimisation
     batch_size: int = 128
-    lr: float = 1e-3
+    # peak rate of the schedule; the paper's Adam runs at a constant 1e-3 (docs/recipe.md, section 13)
+    lr: float = 4e-3
     # learning-rate schedule: "constant" (the paper's Adam at lr) or "cosine" (linear warm-up
     # over warmup_steps, then cosine decay to lr * lr_end_frac at the last step)
     schedule: str = "cosine"
@@ -134,7 +135,7 @@ _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": Non
             "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
-_MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled"}
+_MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun"}
 
 
 def build_model(config: TrainConfig):

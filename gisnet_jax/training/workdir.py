@@ -67,15 +67,17 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     old, new = train_config_from_dict(saved.get("config", {})).to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
     # a switch left at the model's default there and given now with the value that default had
-    # is the same run: the way to resume it once the default has changed
+    # is the same run (the way to resume it once the default has changed), and so is a switch
+    # given there that the model's default now is: what counts is the model they resolve to
     was = config_from_dict(saved["model_config"]) if "model_config" in saved else None
-    diff = [k for k in diff if not (k in ABLATION_FIELDS and old.get(k) is None and was is not None
-                                    and getattr(was, k) == new.get(k))]
+    as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
+    same_model = was is not None and as_json(was) == as_json(build_model(config)[0])
+    diff = [k for k in diff if not (k in ABLATION_FIELDS and (same_model or (
+        old.get(k) is None and was is not None and getattr(was, k) == new.get(k))))]
     extend = _extends(old, new, diff)
     if extend:
         diff = []
     if not diff and was is not None:  # the same switches may resolve to other model defaults
-        as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
         old_m, new_m = as_json(was), as_json(build_model(config)[0])
         changed = [k for k in sorted(old_m) if old_m[k] != new_m.get(k)]
         if changed:
