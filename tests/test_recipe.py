@@ -311,7 +311,7 @@ def test_the_silent_graph_branch_and_the_higher_rate_are_the_default_and_name_ne
     assert TrainConfig().lr == 4e-3  # docs/recipe.md, section 13
     assert model_config("gisnet").nbr_fuse_init == "zero_info"  # section 12
     # without x_info there is nothing to silence: recorded as the plain init, names unmoved by it
-    for name in ("cs_lstm", "v_lstm"):
+    for name in ("cs_lstm", "v_lstm", "cv"):
         assert model_config(name).nbr_fuse_init == "lecun"
         assert model_config(name, nbr_fuse_init="zero_info") == model_config(name)
     assert TrainConfig().run_name() == TrainConfig(nbr_fuse_init="zero_info").run_name()

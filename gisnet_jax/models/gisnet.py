@@ -143,7 +143,7 @@ class ModelConfig:
         if self.maneuver_branches not in MANEUVER_BRANCHES:
             raise ValueError(f"unknown maneuver branches {self.maneuver_branches!r}; valid: "
                              f"{', '.join(MANEUVER_BRANCHES)}")
-        if self.nbr_fuse_init == "zero_info" and not self.use_info:  # nothing to silence
+        if self.nbr_fuse_init == "zero_info" and (not self.use_info or self.name == "cv"):  # nothing to silence
             object.__setattr__(self, "nbr_fuse_init", "lecun")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
             object.__setattr__(self, "maneuver_branches", "labelled")
