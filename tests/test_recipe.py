@@ -39,7 +39,7 @@ def test_the_optimizer_steps_with_the_scheduled_rate(prepared):
     """Adam's first update is lr * sign(grad) (to its epsilon): with warm-up it is 0 at step 0."""
     b = small_batch(prepared[0], 8)
     model = create_model(model_config("v_lstm", dropout=0.0, fuse_norm="none"))
-    for warmup, expect in ((0, TrainConfig().lr), (10, 0.0)):
+    for warmup, expect in ((0, TrainConfig().peak_lr()), (10, 0.0)):
         cfg = TrainConfig(schedule="cosine", warmup_steps=warmup, clip_norm=1e9)
         tx = make_optimizer(cfg, 100)
         state = init_state(model, tx, b, 0)
@@ -308,7 +308,10 @@ def test_the_silent_graph_branch_and_the_higher_rate_are_the_default_and_name_ne
     from gisnet_jax.ablation import VARIANTS
     from gisnet_jax.models.factory import config_from_dict
 
-    assert TrainConfig().lr == 4e-3  # docs/recipe.md, section 13
+    assert TrainConfig().peak_lr() == 4e-3  # docs/recipe.md, section 13
+    # a Gaussian head keeps the rate its NLL phase was measured at (section 14)
+    assert TrainConfig(head="gaussian").peak_lr() == 1e-3 and TrainConfig(head="gaussian", lr=3e-3).peak_lr() == 3e-3
+    assert TrainConfig().run_name() == TrainConfig(lr=4e-3).run_name() != TrainConfig(lr=1e-3).run_name()
     assert model_config("gisnet").nbr_fuse_init == "zero_info"  # section 12
     # without x_info there is nothing to silence: recorded as the plain init, names unmoved by it
     for name in ("cs_lstm", "v_lstm", "cv"):
@@ -336,5 +339,6 @@ def test_a_workdir_whose_switch_became_the_default_resumes_without_it(tmp_path):
     assert wdmod.check_workdir_config(tmp_path, given) == "resume"
     with pytest.raises(ConfigMismatchError, match="--nbr-fuse-init: 'zero_info' there, 'lecun' now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_fuse_init="lecun"))
-    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig(lr=4e-3)) == "resume"  # the default's rate, given
+    with pytest.raises(ConfigMismatchError, match="--lr: None there, 0.001 now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig(lr=1e-3))

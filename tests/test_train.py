@@ -12,7 +12,7 @@ import pytest
 from conftest import small_batch
 from gisnet_jax.inference import PredictorInputError, load_predictor
 from gisnet_jax.errors import ConfigMismatchError, TrainingDivergedError
-from gisnet_jax.training import TrainConfig, evaluate_workdir, train_and_evaluate
+from gisnet_jax.training import TrainConfig, evaluate_workdir, train_and_evaluate, train_config_from_dict
 
 
 def tiny(synth_dir, **kw):
@@ -34,7 +34,7 @@ def test_outputs_of_a_run(run_a):
     for f in ("config.json", "metrics.jsonl", "results.json", "rmse_table.md", "predictions_test.npz"):
         assert (wd / f).exists(), f
     cfg = json.loads((wd / "config.json").read_text())
-    assert cfg["config"]["lr"] == 4e-3 and "jax" in cfg["versions"] and "flax" in cfg["versions"]
+    assert train_config_from_dict(cfg["config"]).peak_lr() == 4e-3 and "jax" in cfg["versions"] and "flax" in cfg["versions"]
     saved = json.loads((wd / "results.json").read_text())
     assert saved["model"] == "gisnet" and saved["split"] == "test" and saved["horizons_s"] == [1, 2, 3, 4, 5]
     assert len(saved["rmse_m"]) == 5 and saved["n_test"] > 0 and "options" in saved and saved["data"]
@@ -130,7 +130,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, t
 
 def test_changed_config_is_refused(run_a, synth_dir):
     wd, _ = run_a
-    with pytest.raises(ConfigMismatchError, match=r"--lr: 0.004 there, 0.01 now.*--seed: 0 there, 1 now"):
+    with pytest.raises(ConfigMismatchError, match=r"--lr: None there, 0.01 now.*--seed: 0 there, 1 now"):
         train_and_evaluate(tiny(synth_dir, lr=1e-2, seed=1), wd, log=lambda *a: None, progress=False)
 
 

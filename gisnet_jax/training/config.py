@@ -20,6 +20,10 @@ from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, M
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
 SCHEDULES = ("constant", "cosine")
+# the default peak learning rates: 4e-3 for the deterministic head; a Gaussian head keeps 1e-3,
+# at which its NLL phase was measured (at 4e-3 the means moved away from their best during
+# the NLL phase and the best checkpoint came before the deviations had learned: section 14)
+DEFAULT_LR, GAUSSIAN_LR = 4e-3, 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,8 +62,9 @@ class TrainConfig:
     merge_us101_lanes: bool = True
     # optimisation
     batch_size: int = 128
-    # peak rate of the schedule; the paper's Adam runs at a constant 1e-3 (docs/recipe.md, section 13)
-    lr: float = 4e-3
+    # peak rate of the schedule (None: DEFAULT_LR, or GAUSSIAN_LR with a Gaussian head; see
+    # peak_lr); the paper's Adam runs at a constant 1e-3 (docs/recipe.md, sections 13 and 14)
+    lr: float | None = None
     # learning-rate schedule: "constant" (the paper's Adam at lr) or "cosine" (linear warm-up
     # over warmup_steps, then cosine decay to lr * lr_end_frac at the last step)
     schedule: str = "cosine"
@@ -100,6 +105,12 @@ class TrainConfig:
         if self.nll_beta < 0:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
 
+    def peak_lr(self) -> float:
+        """The learning rate that the run uses: --lr, or the default for its head."""
+        if self.lr is not None:
+            return self.lr
+        return GAUSSIAN_LR if self.head == "gaussian" else DEFAULT_LR
+
     def model_overrides(self) -> dict:
         return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
 
@@ -122,6 +133,7 @@ class TrainConfig:
         the run, and the same command with a larger --max-steps or --epochs extends it."""
         opts = {k: v for k, v in self.to_dict().items()
                 if k not in ("max_steps", "epochs") and not (k in _NEUTRAL and v == _NEUTRAL[k])}
+        opts["lr"] = self.peak_lr()  # the same run whether the rate is given or the default
         resolved = model_config(self.model, **self.model_overrides())
         for k, before in _MODEL_DEFAULT_WAS.items():
             if opts.get(k) is None and getattr(resolved, k) != before:
@@ -239,7 +251,8 @@ TRAIN_FLAGS = (
     ("--max-steps", "max_steps", dict(type=int, help="training steps (or --epochs if given)")),
     ("--epochs", "epochs", dict(type=float, help="training epochs (used when --max-steps is not given)")),
     ("--batch-size", "batch_size", dict(type=int, help="scenes per batch")),
-    ("--lr", "lr", dict(type=float, help="Adam learning rate")),
+    ("--lr", "lr", dict(type=float, help=f"peak learning rate (default {DEFAULT_LR:g}; {GAUSSIAN_LR:g} with "
+                                         "--head gaussian)")),
     ("--schedule", "schedule", dict(choices=SCHEDULES, help="learning-rate schedule")),
     ("--warmup-steps", "warmup_steps", dict(type=int, help="linear warm-up steps of the cosine schedule")),
     ("--weight-decay", "weight_decay", dict(type=float, help="AdamW weight decay; 0 is plain Adam")),

@@ -251,11 +251,12 @@ def make_bn_recompute(model):
 def learning_rate(config: TrainConfig, total_steps: int):
     """The learning rate as a function of the step (an optax schedule) or a constant."""
     if config.schedule == "constant":
-        return config.lr
+        return config.peak_lr()
     if config.schedule == "cosine":
         warm = min(config.warmup_steps, max(total_steps - 1, 0))
-        return optax.warmup_cosine_decay_schedule(0.0 if warm else config.lr, config.lr, warm,
-                                                  max(total_steps, warm + 1), config.lr * config.lr_end_frac)
+        lr = config.peak_lr()
+        return optax.warmup_cosine_decay_schedule(0.0 if warm else lr, lr, warm, max(total_steps, warm + 1),
+                                                  lr * config.lr_end_frac)
     raise GisnetError(f"unknown schedule {config.schedule!r}")
 
 

@@ -64,8 +64,11 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     if not path.exists():
         return "new"
     saved = json.loads(path.read_text())
-    old, new = train_config_from_dict(saved.get("config", {})).to_dict(), config.to_dict()
+    old_cfg = train_config_from_dict(saved.get("config", {}))
+    old, new = old_cfg.to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    if old_cfg.peak_lr() == config.peak_lr():  # a rate given there that is the default now, or back
+        diff = [k for k in diff if k != "lr"]
     # a switch left at the model's default there and given now with the value that default had
     # is the same run (the way to resume it once the default has changed), and so is a switch
     # given there that the model's default now is: what counts is the model they resolve to
