@@ -118,11 +118,13 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     continuation gives the uninterrupted run's losses. Adam makes any run chaotic at float level (two equal runs on different device
     counts part by 1e-3 within about 20 steps; with the step-weighted loss, by 1.4e-4 five
     steps after the resume), so the losses are compared over the first three steps after the
-    resume, to 1e-4 (they agree to about 1e-6), and the whole curve to 1%."""
+    resume, to 1e-4 (they agree to about 1e-6), and the whole curve to 1%. Those rates hold at a
+    peak learning rate of 1e-3, which the run is given; the default 4e-3 amplifies the drift
+    faster (3e-4 two steps after the resume)."""
     from gisnet_jax.training import TrainConfig, train_and_evaluate
 
     cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
-                      eval_batches=1, eval_batch_size=256, patience=100)
+                      eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3)
     quiet = dict(log=lambda *a: None, progress=False)
 
     def record(into):
