@@ -190,3 +190,19 @@ def test_an_mse_phase_checkpoint_is_never_the_best():
     assert _judge(meta, [2.5], 1050, 1, _may_be_best(meta, 1050, 1500)) == (False, True)
     # deterministic models, and a run that never reaches the NLL, keep every evaluation
     assert _may_be_best({"nll_from": None}, 150, 1500) and _may_be_best({"nll_from": 2000}, 150, 1500)
+
+
+def test_the_nll_phase_picks_its_best_checkpoint_by_validation_nll():
+    """The NLL phase's evaluation with the lowest validation NLL is the best, even where an
+    earlier one had the lower RMSE (sigma still untrained there); models without a Gaussian
+    head, and checkpoints saved before the choice existed, keep the RMSE."""
+    from gisnet_jax.training.loop import _criterion, _judge
+
+    meta = {"best_val": None, "best_step": None, "bad_evals": 0, "stopped": False, "nll_from": 750, "best_by": "nll"}
+    evals = {900: {"rmse_m": [1.56], "nll": [2.03]}, 1050: {"rmse_m": [1.66], "nll": [1.59]},
+             1500: {"rmse_m": [1.57], "nll": [1.29]}}
+    assert [_judge(meta, _criterion(meta, v), s, 6)[0] for s, v in evals.items()] == [True, True, True]
+    assert meta["best_step"] == 1500 and meta["best_val"] == 1.29
+    by_rmse = dict(meta, best_val=None, best_step=None, best_by="rmse")
+    assert [_judge(by_rmse, _criterion(by_rmse, v), s, 6)[0] for s, v in evals.items()] == [True, False, False]
+    assert _criterion({}, evals[900]) == [1.56]  # an old checkpoint's meta: the RMSE it was trained with

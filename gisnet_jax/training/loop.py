@@ -177,7 +177,8 @@ def total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
 
 def _resume(run: Run, state, mode: str):
     """(state, meta) to start from: the latest checkpoint, or the fresh state at step 0."""
-    fresh = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False}
+    fresh = {"epoch": 0, "batch": 0, "best_val": None, "best_step": None, "bad_evals": 0, "stopped": False,
+             "best_by": None}
     state, meta = run.store.restore_or_init(state)
     if meta is None:
         return state, fresh
@@ -199,6 +200,10 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     cfg = run.config
     # the step the loss turns from MSE to NLL (Gaussian head), kept with the checkpoints
     nll_from = meta.setdefault("nll_from", cfg.nll_from(run.total))
+    if "best_by" not in meta:  # a checkpoint from before the choice: validation RMSE, as it was trained
+        meta["best_by"] = "rmse"
+    elif meta["best_by"] is None:
+        meta["best_by"] = "nll" if nll_from is not None and nll_from < run.total else "rmse"
     weights = step_weights(cfg.step_weight_power)
     if run.mesh is None:
         train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight,
@@ -226,7 +231,8 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
             stop = False
             if evaluate:
                 state, val = validator(state, step)
-                improved, stop = _judge(meta, val["rmse_m"], step, cfg.patience, _may_be_best(meta, step, run.total))
+                improved, stop = _judge(meta, _criterion(meta, val), step, cfg.patience,
+                                        _may_be_best(meta, step, run.total))
                 rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]],
                            val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4))
                 if "nll" in val:
@@ -317,6 +323,13 @@ def _may_be_best(meta: dict, step: int, total: int) -> bool:
     untrained), unless the run never reaches the NLL phase."""
     nll_from = meta.get("nll_from")
     return nll_from is None or nll_from >= total or step > nll_from
+
+
+def _criterion(meta: dict, val: dict):
+    """What picks the best checkpoint: the validation NLL per horizon for a Gaussian head that
+    reaches its NLL phase (what that phase trains; the lowest RMSE there came at the phase's
+    first evaluation, before sigma and rho had learned), the validation RMSE otherwise."""
+    return val["nll"] if meta.get("best_by") == "nll" else val["rmse_m"]
 
 
 def _judge(meta: dict, val, step: int, patience: int, candidate: bool = True) -> tuple[bool, bool]:
