@@ -197,15 +197,14 @@ class TrajectoryModel(nn.Module):
             batch = mirror_batch(batch, flip)
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
         encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
-        if cfg.needs_neighbours and cfg.nbr_encoder == "separate":
+        if cfg.needs_neighbours:
             inp = encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input, batch.nbr_scene)
-            target_enc = encoder(inp[:b])
-            nbr_enc = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")(inp[b:])
-        elif cfg.needs_neighbours:
-            # one pass of the shared LSTM over targets and the neighbour budget together
-            enc = encoder(encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input,
-                                        batch.nbr_scene))
-            target_enc, nbr_enc = enc[:b], enc[b:]
+            if cfg.nbr_encoder == "separate":
+                target_enc = encoder(inp[:b])
+                nbr_enc = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")(inp[b:])
+            else:  # one pass of the shared LSTM over targets and the neighbour budget together
+                enc = encoder(inp)
+                target_enc, nbr_enc = enc[:b], enc[b:]
         else:
             target_enc, nbr_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input)), None
         feats = []

@@ -21,8 +21,8 @@ __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", 
 
 SCHEDULES = ("constant", "cosine")
 # the default peak learning rates: 4e-3 for the deterministic head; a Gaussian head keeps 1e-3,
-# at which its NLL phase was measured (at 4e-3 the means moved away from their best during
-# the NLL phase and the best checkpoint came before the deviations had learned: section 14)
+# at which its NLL phase was measured (4e-3 only under the earlier checkpoint rule, when one
+# seed kept a checkpoint whose deviations had not learned: docs/recipe.md, section 14)
 DEFAULT_LR, GAUSSIAN_LR = 4e-3, 1e-3
 
 
@@ -204,10 +204,11 @@ ABLATION_FLAGS = (
     ("--fuse-norm", "fuse_norm", dict(choices=FUSE_NORMS,
                                       help="normalisation of the fused encoding: batch (paper), layer or none")),
     ("--nbr-fuse-init", "nbr_fuse_init", dict(choices=NBR_FUSE_INITS, help="initial fuse-layer weights of the "
-                                                                           "neighbour branches: lecun (default); zero "
-                                                                           "(x_social and x_info: the model starts as "
-                                                                           "v_lstm); zero_info (x_info: gisnet starts "
-                                                                           "as cs_lstm); not in the paper")),
+                                                                           "neighbour branches: zero_info (default; "
+                                                                           "x_info's start at zero, so gisnet starts "
+                                                                           "as cs_lstm); zero (x_social's too: the "
+                                                                           "model starts as v_lstm); lecun (drawn like "
+                                                                           "every other weight, the paper's)")),
     ("--nbr-encoder", "nbr_encoder", dict(choices=NBR_ENCODERS, help="the LSTM of the neighbours' histories: "
                                                                      "shared with the target's (paper, default) or a "
                                                                      "separate one of the same size (not in the paper)")),
