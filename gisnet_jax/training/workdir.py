@@ -74,14 +74,14 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     # given there that the model's default now is: what counts is the model they resolve to
     was = config_from_dict(saved["model_config"]) if "model_config" in saved else None
     as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
-    same_model = was is not None and as_json(was) == as_json(build_model(config)[0])
+    old_m, new_m = (as_json(was), as_json(build_model(config)[0])) if was is not None else (None, None)
+    same_model = was is not None and old_m == new_m
     diff = [k for k in diff if not (k in ABLATION_FIELDS and (same_model or (
         old.get(k) is None and was is not None and getattr(was, k) == new.get(k))))]
     extend = _extends(old, new, diff)
     if extend:
         diff = []
     if not diff and was is not None:  # the same switches may resolve to other model defaults
-        old_m, new_m = as_json(was), as_json(build_model(config)[0])
         changed = [k for k in sorted(old_m) if old_m[k] != new_m.get(k)]
         if changed:
             desc = "; ".join(f"{k}: {old_m[k]!r} there, {new_m.get(k)!r} now" for k in changed)
