@@ -102,9 +102,10 @@ def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
     assert json.loads((tmp_path / "config.json").read_text())["config"]["ema"] == 0.9 and res["n_test"] > 0
 
 
-def test_cv_residual_with_a_silent_decoder_is_the_cv_filter(prepared):
+@pytest.mark.parametrize("output", ["cv_residual", "cv_acceleration"])
+def test_cv_residual_with_a_silent_decoder_is_the_cv_filter(prepared, output):
     b = small_batch(prepared[0], 8, moving=True)
-    model = create_model(model_config("gisnet", output="cv_residual"))
+    model = create_model(model_config("gisnet", output=output))
     v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     params = jax.tree.map(lambda x: x, v["params"])
     params["decoder"]["out"] = jax.tree.map(jnp.zeros_like, params["decoder"]["out"])
@@ -113,6 +114,24 @@ def test_cv_residual_with_a_silent_decoder_is_the_cv_filter(prepared):
     np.testing.assert_allclose(out, cv, rtol=1e-6, atol=1e-5)
     # with the trained-from-scratch decoder it is a correction, not the filter itself
     assert float(jnp.max(jnp.abs(model.apply(v, b) - cv))) > 1e-3
+
+
+def test_cv_acceleration_sums_velocity_changes_twice():
+    from gisnet_jax.models.gisnet import decoder_future
+
+    raw = np.zeros((1, 25, 2), np.float32)
+    raw[0, 0, 1] = 1.0  # one velocity change at the first step: + 1 ft per step along the road from then on
+    raw[0, 3, 0] = -2.0  # and one across it at the fourth: - 0.2 ft per step from then on
+    cv = np.zeros((1, 25, 2), np.float32)
+    out = np.asarray(decoder_future(jnp.asarray(raw), jnp.asarray(cv), jnp.asarray([10.0, 100.0]),
+                                    model_config("gisnet", output="cv_acceleration")))
+    k = np.arange(25)
+    np.testing.assert_allclose(out[0, :, 1], k + 1.0, rtol=1e-6)
+    np.testing.assert_allclose(out[0, :, 0], np.where(k >= 3, -0.2 * (k - 2), 0.0), rtol=1e-5, atol=1e-6)
+    # the displacement residual of the same raw output jumps at once and stays
+    disp = np.asarray(decoder_future(jnp.asarray(raw), jnp.asarray(cv), jnp.asarray([10.0, 100.0]),
+                                     model_config("gisnet", output="cv_residual")))
+    np.testing.assert_allclose(disp[0, :, 1], np.full(25, 10.0), rtol=1e-6)
 
 
 def test_velocity_input_is_the_scaled_finite_difference():
@@ -155,7 +174,7 @@ def test_recipe_switches_keep_padding_invariance(prepared, kw):
 
 
 def test_unknown_recipe_values_are_refused():
-    with pytest.raises(ValueError, match="valid: displacement, position, cv_residual"):
+    with pytest.raises(ValueError, match="valid: displacement, position, cv_residual, cv_acceleration"):
         model_config("gisnet", output="velocity")
     with pytest.raises(ValueError, match="valid: batch, layer, none"):
         model_config("gisnet", fuse_norm="group")
@@ -309,8 +328,8 @@ def test_the_silent_graph_branch_and_the_higher_rate_are_the_default_and_name_ne
     from gisnet_jax.models.factory import config_from_dict
 
     assert TrainConfig().peak_lr() == 4e-3  # docs/recipe.md, section 13
-    # a Gaussian head keeps the rate its NLL phase was measured at (section 14)
-    assert TrainConfig(head="gaussian").peak_lr() == 1e-3 and TrainConfig(head="gaussian", lr=3e-3).peak_lr() == 3e-3
+    # one default for every head since the NLL checkpoint rule (section 14)
+    assert TrainConfig(head="gaussian").peak_lr() == 4e-3 and TrainConfig(head="gaussian", lr=3e-3).peak_lr() == 3e-3
     assert TrainConfig().run_name() == TrainConfig(lr=4e-3).run_name() != TrainConfig(lr=1e-3).run_name()
     assert model_config("gisnet").nbr_fuse_init == "zero_info"  # section 12
     # without x_info there is nothing to silence: recorded as the plain init, names unmoved by it
@@ -340,5 +359,28 @@ def test_a_workdir_whose_switch_became_the_default_resumes_without_it(tmp_path):
     with pytest.raises(ConfigMismatchError, match="--nbr-fuse-init: 'zero_info' there, 'lecun' now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_fuse_init="lecun"))
     assert wdmod.check_workdir_config(tmp_path, TrainConfig(lr=4e-3)) == "resume"  # the default's rate, given
-    with pytest.raises(ConfigMismatchError, match="--lr: None there, 0.001 now"):
+    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig(lr=1e-3))
+
+
+def test_a_gaussian_run_from_before_its_rate_rose_is_not_resumed_at_the_new_rate(tmp_path):
+    """A Gaussian head's workdir saved with no rate of its own and no recorded peak_lr ran at
+    1e-3: the plain command (now 4e-3) is refused, --lr 1e-3 resumes it; a run saved now
+    records its rate, so the plain command resumes it."""
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.errors import ConfigMismatchError
+    from gisnet_jax.training.config import build_model
+
+    plain = TrainConfig(head="gaussian")
+    mcfg = dataclasses.asdict(build_model(plain)[0])
+    (tmp_path / "config.json").write_text(json.dumps({"config": plain.to_dict(), "model_config": mcfg}))
+    with pytest.raises(ConfigMismatchError, match="--lr: 0.001 there, 0.004 now"):
+        wdmod.check_workdir_config(tmp_path, plain)
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig(head="gaussian", lr=1e-3)) == "resume"
+    from gisnet_jax.data.batching import BatchSpec
+
+    wdmod.write_run_config(tmp_path, plain, build_model(plain)[0], "test data", BatchSpec(8, 64))
+    assert json.loads((tmp_path / "config.json").read_text())["peak_lr"] == 4e-3
+    assert wdmod.check_workdir_config(tmp_path, plain) == "resume"
+    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(head="gaussian", lr=1e-3))

@@ -130,7 +130,7 @@ def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, t
 
 def test_changed_config_is_refused(run_a, synth_dir):
     wd, _ = run_a
-    with pytest.raises(ConfigMismatchError, match=r"--lr: None there, 0.01 now.*--seed: 0 there, 1 now"):
+    with pytest.raises(ConfigMismatchError, match=r"--lr: 0.004 there, 0.01 now.*--seed: 0 there, 1 now"):
         train_and_evaluate(tiny(synth_dir, lr=1e-2, seed=1), wd, log=lambda *a: None, progress=False)
 
 

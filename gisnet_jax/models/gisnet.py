@@ -30,7 +30,7 @@ __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneu
            "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
-OUTPUT_KINDS = ("displacement", "position", "cv_residual")
+OUTPUT_KINDS = ("displacement", "position", "cv_residual", "cv_acceleration")
 ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "position_target_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
@@ -69,7 +69,10 @@ class ModelConfig:
     # "cv_residual" (default): the decoder emits per-step displacements whose sums correct the
     # constant-velocity Kalman filter's extrapolation of the history (a zero output is the CV
     # baseline); "displacement" (the paper's form): the summed displacements are the positions
-    # (a constant output is constant velocity); "position": positions directly
+    # (a constant output is constant velocity); "position": positions directly;
+    # "cv_acceleration" (not in the paper; docs/recipe.md, section 15): the decoder emits per-step
+    # velocity changes, summed twice into the correction of the CV extrapolation, so that a
+    # correction grows with the horizon as an acceleration's does
     output: str = "cv_residual"
     # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
     # (x, y and the finite-difference velocity, scaled like the positions) or
@@ -247,7 +250,7 @@ class TrajectoryModel(nn.Module):
             x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
         gaussian = cfg.head == "gaussian"
         decoder = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")
-        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output == "cv_residual" else None
+        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output in ("cv_residual", "cv_acceleration") else None
         future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
         if not cfg.maneuvers:
             return mirror_output(future(decoder(x), cv), flip)
@@ -342,6 +345,8 @@ def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig)
     out = raw[..., :2]
     if cfg.output == "position":
         out = out * scale
+    elif cfg.output == "cv_acceleration":  # velocity changes per 0.2 s step: a hundredth of the scale
+        out = jnp.cumsum(jnp.cumsum(out * (scale / 100.0), axis=1), axis=1) + cv
     else:
         out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
         if cfg.output == "cv_residual":

@@ -20,10 +20,10 @@ from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, M
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
 SCHEDULES = ("constant", "cosine")
-# the default peak learning rates: 4e-3 for the deterministic head; a Gaussian head keeps 1e-3,
-# at which its NLL phase was measured (4e-3 only under the earlier checkpoint rule, when one
-# seed kept a checkpoint whose deviations had not learned: docs/recipe.md, section 14)
-DEFAULT_LR, GAUSSIAN_LR = 4e-3, 1e-3
+# the default peak learning rate, for every head (docs/recipe.md, sections 13 and 14). Runs of a
+# Gaussian head saved without a rate of their own before its default rose ran at
+# LEGACY_GAUSSIAN_LR; workdir.check_workdir_config knows it, so they are not resumed at another.
+DEFAULT_LR, LEGACY_GAUSSIAN_LR = 4e-3, 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +62,8 @@ class TrainConfig:
     merge_us101_lanes: bool = True
     # optimisation
     batch_size: int = 128
-    # peak rate of the schedule (None: DEFAULT_LR, or GAUSSIAN_LR with a Gaussian head; see
-    # peak_lr); the paper's Adam runs at a constant 1e-3 (docs/recipe.md, sections 13 and 14)
+    # peak rate of the schedule (None: DEFAULT_LR; see peak_lr); the paper's Adam runs at a
+    # constant 1e-3 (docs/recipe.md, sections 13 and 14)
     lr: float | None = None
     # learning-rate schedule: "constant" (the paper's Adam at lr) or "cosine" (linear warm-up
     # over warmup_steps, then cosine decay to lr * lr_end_frac at the last step)
@@ -106,10 +106,8 @@ class TrainConfig:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
 
     def peak_lr(self) -> float:
-        """The learning rate that the run uses: --lr, or the default for its head."""
-        if self.lr is not None:
-            return self.lr
-        return GAUSSIAN_LR if self.head == "gaussian" else DEFAULT_LR
+        """The learning rate that the run uses: --lr, or the default."""
+        return DEFAULT_LR if self.lr is None else self.lr
 
     def model_overrides(self) -> dict:
         return {k: getattr(self, k) for k in ABLATION_FIELDS if getattr(self, k) is not None}
@@ -214,9 +212,9 @@ ABLATION_FLAGS = (
                                                                      "separate one of the same size (not in the paper)")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
-    ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, or "
+    ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, "
                                                            "displacements that correct the constant-velocity "
-                                                           "extrapolation")),
+                                                           "extrapolation, or velocity changes that correct it")),
     ("--enc-input", "enc_input", dict(choices=ENC_INPUTS, help="encoder input per history point: (x, y) as in the "
                                                                "paper, or also the velocity (of every vehicle, "
                                                                "for neighbours relative to their target's, or "
@@ -252,8 +250,7 @@ TRAIN_FLAGS = (
     ("--max-steps", "max_steps", dict(type=int, help="training steps (or --epochs if given)")),
     ("--epochs", "epochs", dict(type=float, help="training epochs (used when --max-steps is not given)")),
     ("--batch-size", "batch_size", dict(type=int, help="scenes per batch")),
-    ("--lr", "lr", dict(type=float, help=f"peak learning rate (default {DEFAULT_LR:g}; {GAUSSIAN_LR:g} with "
-                                         "--head gaussian)")),
+    ("--lr", "lr", dict(type=float, help=f"peak learning rate (default {DEFAULT_LR:g})")),
     ("--schedule", "schedule", dict(choices=SCHEDULES, help="learning-rate schedule")),
     ("--warmup-steps", "warmup_steps", dict(type=int, help="linear warm-up steps of the cosine schedule")),
     ("--weight-decay", "weight_decay", dict(type=float, help="AdamW weight decay; 0 is plain Adam")),

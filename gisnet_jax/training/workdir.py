@@ -17,7 +17,7 @@ from gisnet_jax.evaluate import HORIZONS_S, evaluate_split, make_eval_step
 from gisnet_jax.io import write_atomic_text, write_json
 from gisnet_jax.models.factory import ABLATION_FIELDS, config_from_dict, create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
-from gisnet_jax.training.config import TrainConfig, build_model, train_config_from_dict
+from gisnet_jax.training.config import LEGACY_GAUSSIAN_LR, TrainConfig, build_model, train_config_from_dict
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.step import eval_variables, init_state, make_optimizer
 
@@ -57,6 +57,14 @@ def _extends(old: dict, new: dict, diff: list) -> bool:
     return False
 
 
+def _saved_peak_lr(saved: dict, old_cfg: TrainConfig) -> float:
+    """The rate that a saved run trained at: recorded since the Gaussian head's default rose;
+    before that, a Gaussian head without a rate of its own ran at LEGACY_GAUSSIAN_LR."""
+    if "peak_lr" in saved:
+        return saved["peak_lr"]
+    return LEGACY_GAUSSIAN_LR if old_cfg.lr is None and old_cfg.head == "gaussian" else old_cfg.peak_lr()
+
+
 def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     """"new", "resume" or "extend" (the same run with a larger --max-steps or --epochs); raises
     ConfigMismatchError when the workdir's run had other options."""
@@ -67,8 +75,9 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     old_cfg = train_config_from_dict(saved.get("config", {}))
     old, new = old_cfg.to_dict(), config.to_dict()
     diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-    if old_cfg.peak_lr() == config.peak_lr():  # a rate given there that is the default now, or back
-        diff = [k for k in diff if k != "lr"]
+    # what counts is the rate: one given there that is the default now (or back) is the same run
+    rates = _saved_peak_lr(saved, old_cfg), config.peak_lr()
+    diff = sorted([k for k in diff if k != "lr"] + (["lr"] if rates[0] != rates[1] else []))
     # a switch left at the model's default there and given now with the value that default had
     # is the same run (the way to resume it once the default has changed), and so is a switch
     # given there that the model's default now is: what counts is the model they resolve to
@@ -88,7 +97,8 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
             raise ConfigMismatchError(f"{workdir} holds a run of another model definition ({desc}); use another "
                                       "--workdir, or pass those options explicitly to resume")
     if diff:
-        desc = "; ".join(f"--{k.replace('_', '-')}: {old.get(k)!r} there, {new.get(k)!r} now" for k in diff)
+        shown = lambda k, i: f"{rates[i]:g}" if k == "lr" else repr((old, new)[i].get(k))
+        desc = "; ".join(f"--{k.replace('_', '-')}: {shown(k, 0)} there, {shown(k, 1)} now" for k in diff)
         raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
                                   "or the same options to resume (a larger --max-steps or --epochs extends it)")
     return "extend" if extend else "resume"
@@ -98,7 +108,8 @@ def write_run_config(workdir: Path, config: TrainConfig, mcfg, data_desc: str, s
     """config.json: the options, the resolved model, versions, commit, data and batch shape."""
     workdir.mkdir(parents=True, exist_ok=True)
     write_atomic_text(workdir / "config.json", json.dumps(
-        {"config": config.to_dict(), "model_config": dataclasses.asdict(mcfg), "versions": versions(),
+        {"config": config.to_dict(), "peak_lr": config.peak_lr(), "model_config": dataclasses.asdict(mcfg),
+         "versions": versions(),
          "git_commit": git_commit(), "data": data_desc, "batch_spec": dataclasses.asdict(spec)}, indent=2))
 
 
