@@ -31,6 +31,7 @@ __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneu
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual", "cv_acceleration")
+CV_OUTPUTS = ("cv_residual", "cv_acceleration")  # the outputs that correct the CV extrapolation
 ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "position_target_velocity")
 FUSE_NORMS = ("batch", "layer", "none")
 HEADS = ("deterministic", "gaussian")
@@ -250,7 +251,7 @@ class TrajectoryModel(nn.Module):
             x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
         gaussian = cfg.head == "gaussian"
         decoder = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")
-        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output in ("cv_residual", "cv_acceleration") else None
+        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output in CV_OUTPUTS else None
         future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
         if not cfg.maneuvers:
             return mirror_output(future(decoder(x), cv), flip)
@@ -341,16 +342,16 @@ def mirror_output(out: Array, flip: Array | None) -> Array:
 def decoder_future(raw: Array, cv: Array | None, scale: Array, cfg: ModelConfig) -> Array:
     """Positions [R, 25, 2] in feet (with the Gaussian head also the deviations and the
     correlation, [R, 25, 5]) from the decoder's raw output; `cv` is the constant-velocity
-    extrapolation that a "cv_residual" output corrects."""
+    extrapolation that the CV_OUTPUTS correct."""
     out = raw[..., :2]
     if cfg.output == "position":
         out = out * scale
     elif cfg.output == "cv_acceleration":  # velocity changes per 0.2 s step: a hundredth of the scale
-        out = jnp.cumsum(jnp.cumsum(out * (scale / 100.0), axis=1), axis=1) + cv
+        out = jnp.cumsum(jnp.cumsum(out * (scale / 100.0), axis=1), axis=1)
     else:
         out = jnp.cumsum(out * (scale / 10.0), axis=1)  # steps of 0.2 s: a tenth of the scale
-        if cfg.output == "cv_residual":
-            out = out + cv
+    if cfg.output in CV_OUTPUTS:
+        out = out + cv
     if cfg.head != "gaussian":
         return out
     # deviations of the order of a step's scale at zero output; rho strictly inside (-1, 1)
