@@ -127,6 +127,9 @@ def _summarise(runs: dict) -> dict:
             if all(key in r for r in rs):
                 a = np.array([r[key] for r in rs])
                 out[v][f"mean_{key}"], out[v][f"std_{key}"] = a.mean(0).round(4).tolist(), a.std(0).round(4).tolist()
+        if all("rmse_m_components" in r for r in rs):
+            out[v]["components"] = {part: {"mean_rmse_m": np.array([r["rmse_m_components"][part] for r in rs])
+                                           .mean(0).round(4).tolist()} for part in rs[0]["rmse_m_components"]}
         if all("rmse_m_by_context" in r for r in rs):
             out[v]["context"] = {}
             for group in rs[0]["rmse_m_by_context"]:
@@ -164,6 +167,13 @@ def ablation_markdown(res: dict) -> str:
         for v, x in prob.items():
             lines.append(f"| {v} | " + " | ".join(f"{m:.2f} ± {d:.2f}" for m, d in zip(x["mean_nll"], x["std_nll"]))
                          + " | " + " ".join(f"{c:.0%}" for c in x["mean_coverage_2sigma"]) + " |")
+    comp = {v: x["components"] for v, x in res["variants"].items() if "components" in x}
+    if comp:
+        lines += ["", "The error's parts across the road (x) and along it (y), RMSE (m), mean over seeds, at 1-5 s:", "",
+                  "| variant | across | along |", "| --- | --- | --- |"]
+        for v, c in comp.items():
+            lines.append(f"| {v} | " + " | ".join(" ".join(f"{x:.2f}" for x in c[part]["mean_rmse_m"])
+                                                 for part in ("across", "along")) + " |")
     ctx = {v: x["context"] for v, x in res["variants"].items() if "context" in x}
     if ctx:
         first = next(iter(ctx.values()))  # every variant scores the same test samples

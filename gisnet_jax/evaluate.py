@@ -109,6 +109,8 @@ def make_eval_step(model):
         err = jnp.sum((pred[..., :2] - batch.fut) ** 2, -1)
         per_step = lambda x: jnp.sum(jnp.where(mask, x, 0.0), 0)
         sums = {"sq": per_step(err), "count": jnp.sum(mask, 0)}
+        # x runs across the road (Local_X), y along it (Local_Y)
+        sums["sq_across"] = per_step((pred[..., 0] - batch.fut[..., 0]) ** 2)
         groups = context_groups(batch).astype(err.dtype)  # [B, G]
         sums["sq_context"] = jnp.einsum("bg,bt->gt", groups, jnp.where(mask, err, 0.0))
         sums["count_context"] = jnp.einsum("bg,bt->gt", groups, mask.astype(err.dtype))
@@ -171,6 +173,10 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
     out = {"rmse_m_per_step": rmse_from_sums(totals.get("sq", np.zeros(25)), cnt), "n": int(cnt[0])}
     out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
     per = lambda k: totals[k] / np.maximum(cnt, 1)
+    if "sq_across" in totals:  # the error's parts across and along the road: across^2 + along^2 = rmse^2
+        sq_along = np.maximum(totals["sq"] - totals["sq_across"], 0.0)
+        out["rmse_m_components"] = {"across": rmse_from_sums(totals["sq_across"], cnt)[list(HORIZON_STEPS)],
+                                    "along": rmse_from_sums(sq_along, cnt)[list(HORIZON_STEPS)]}
     if "sq_context" in totals:
         out["rmse_m_by_context"] = {
             name: {"n": int(totals["count_context"][g, 0]),
@@ -229,6 +235,14 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
             for key, label, fmt in (("nll", "NLL", "{:.2f}"), ("coverage_1sigma", "in 1 sigma", "{:.0%}"),
                                     ("coverage_2sigma", "in 2 sigma", "{:.0%}")):
                 extra += f"| {name} | {label} | " + " | ".join(fmt.format(v) for v in r[key]) + " |\n"
+    comp = [r for r in rows if "rmse_m_components" in r]
+    if comp:  # where the error lies: across the road (lane changes) or along it (speed changes)
+        extra += ("\nThe RMSE's parts (m) across the road (x) and along it (y); across^2 + along^2 = RMSE^2:\n\n"
+                  "| model | part | 1 s | 2 s | 3 s | 4 s | 5 s |\n| --- | --- | --- | --- | --- | --- | --- |\n")
+        for r in comp:
+            name = DISPLAY.get(r["model"], r["model"])
+            for part, vals in r["rmse_m_components"].items():
+                extra += f"| {name} | {part} | " + " | ".join(f"{v:.2f}" for v in vals) + " |\n"
     ctx = [r for r in rows if "rmse_m_by_context" in r]
     if ctx:  # where the neighbour branches have something to see
         extra += ("\nRMSE (m) by scene context: the number of neighbours in the sample's grid, and whether one of "

@@ -56,6 +56,8 @@ def test_results_agree_with_rmse_by_hand(run_a):
         by_hand.append(np.sqrt(se.sum() / m.sum()) * 0.3048)
     saved = json.loads((wd / "results.json").read_text())
     np.testing.assert_allclose(saved["rmse_m"], by_hand, atol=1e-4)
+    along = [np.sqrt(((pred[mask[:, j], j, 1] - fut[mask[:, j], j, 1]) ** 2).mean()) * 0.3048 for j in (4, 9, 14, 19, 24)]
+    np.testing.assert_allclose(saved["rmse_m_components"]["along"], along, atol=1e-4)
     table = (wd / "rmse_table.md").read_text()
     row = next(line for line in table.splitlines() if "this run" in line)
     assert [float(x) for x in re.findall(r"\| (\d+\.\d\d)", row)] == [round(v, 2) for v in by_hand]
@@ -313,6 +315,9 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
                                                             for r in runs], 0), atol=1e-4)
     assert f"| {ctx['mean_rmse_m'][0]:.2f} / {ctx['mean_rmse_m'][-1]:.2f} |" in md
     assert "3+ neighbours" in (tmp_path / "gisnet-no_info-seed0" / "rmse_table.md").read_text()
+    along = v["gisnet-no_info"]["components"]["along"]["mean_rmse_m"]  # the seeds' mean of the along-road part
+    np.testing.assert_allclose(along, np.mean([r["rmse_m_components"]["along"] for r in runs], 0), atol=1e-4)
+    assert " ".join(f"{x:.2f}" for x in along) + " |" in md
     from experiments.ablation import _shard
 
     assert _shard("1/2") == (1, 2)
@@ -432,3 +437,26 @@ def test_rmse_by_scene_context_partitions_the_samples(prepared):
         assert by[group]["n"] == sel.sum(), group
         want = rmse_from_predictions(res["pred"][sel], res["fut"][sel], res["mask"][sel])[[4, 9, 14, 19, 24]]
         np.testing.assert_allclose(by[group]["rmse_m"], want, rtol=1e-5, err_msg=group)
+
+
+def test_rmse_components_split_the_error_across_and_along_the_road(prepared):
+    """rmse_m_components: the across-road (x) and along-road (y) parts are the per-axis RMSEs of
+    the predictions, their squares add up to the RMSE's, and results.json and the table carry them."""
+    from gisnet_jax.evaluate import evaluate_split, make_eval_step, rmse_table_md
+    from gisnet_jax.models import create_model
+    from gisnet_jax.training import batch_spec
+
+    prep, _ = prepared
+    res = evaluate_split(make_eval_step(create_model("cv")), {}, prep, prep.split_indices("val"), batch_spec(prep, 64),
+                         collect=True)
+    comp = res["rmse_m_components"]
+    steps = [4, 9, 14, 19, 24]
+    for part, axis in (("across", 0), ("along", 1)):
+        err = np.where(res["mask"], (res["pred"][..., axis].astype(np.float64) - res["fut"][..., axis]) ** 2, 0.0)
+        want = np.sqrt(err.sum(0) / res["mask"].sum(0)) * 0.3048
+        np.testing.assert_allclose(comp[part], want[steps], rtol=1e-5, err_msg=part)
+    np.testing.assert_allclose(np.hypot(comp["across"], comp["along"]), res["rmse_m"], rtol=1e-5)
+    assert np.all(comp["along"] > comp["across"])  # CV on a highway errs along the road more than across it
+    row = {"model": "cv", "split": "val", "n_test": res["n"], "rmse_m": res["rmse_m"], "rmse_m_components": comp}
+    table = rmse_table_md([row], "synthetic", {})
+    assert "| CV | along | " + " | ".join(f"{v:.2f}" for v in comp["along"]) + " |" in table

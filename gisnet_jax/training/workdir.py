@@ -160,6 +160,10 @@ def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res
             # over the six maneuver modes with --maneuvers on, else of the one prediction
             "minade_m": round(float(res["minade_m"]), 4), "minfde_m": round(float(res["minfde_m"]), 4),
             **({"maneuver_accuracy": res["maneuver_accuracy"]} if "maneuver_accuracy" in res else {}),
+            # the error across the road (x) and along it (y)
+            **({"rmse_m_components": {k: [round(float(v), 4) for v in vals]
+                                      for k, vals in res["rmse_m_components"].items()}}
+               if "rmse_m_components" in res else {}),
             # by scene context: the neighbours in the sample's grid, a leader among them or not
             **({"rmse_m_by_context": {k: {"n": g["n"], "rmse_m": [round(float(v), 4) for v in g["rmse_m"]]}
                                       for k, g in res["rmse_m_by_context"].items()}}
