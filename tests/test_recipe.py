@@ -208,6 +208,39 @@ def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_the
     assert 0.55 < float(np.asarray(keep)[real].mean()) < 0.85
 
 
+def test_history_noise_is_drawn_per_vehicle_in_training_only(prepared):
+    """`hist_noise_ft`: N(0, sigma^2) on every history point of targets and real neighbours, the
+    same noise for a vehicle wherever the batch puts it, none on the future, none in evaluation."""
+    from gisnet_jax.models.gisnet import noisy_histories
+
+    prep = prepared[0]
+    b = small_batch(prep, 64)
+    rng = jax.random.PRNGKey(5)
+    noisy = noisy_histories(rng, b, 2.0)
+    d_t, d_n = np.asarray(noisy.hist - b.hist), np.asarray(noisy.nbr_hist - b.nbr_hist)
+    real = np.asarray(b.nbr_mask)
+    assert 1.8 < d_t.std() < 2.2 and abs(d_t.mean()) < 0.1 and 1.8 < d_n[real].std() < 2.2
+    assert not d_n[~real].any()  # padding rows stay zero
+    np.testing.assert_array_equal(noisy.fut, b.fut)
+    # wherever the batch puts a neighbour, it gets the same noise
+    n = int(real.sum())
+    perm = np.r_[np.random.default_rng(0).permutation(n), np.arange(n, len(real))]
+    shuffled = b._replace(nbr_hist=b.nbr_hist[perm], nbr_cell=b.nbr_cell[perm], nbr_scene=b.nbr_scene[perm],
+                          nbr_mask=b.nbr_mask[perm])
+    np.testing.assert_allclose(np.asarray(noisy_histories(rng, shuffled, 2.0).nbr_hist), np.asarray(noisy.nbr_hist)[perm],
+                               rtol=1e-6)
+    # the target's noise differs from each of its neighbours'
+    assert not np.allclose(d_t[np.asarray(b.nbr_scene)[0]], d_n[0])
+    model = create_model(model_config("gisnet", hist_noise_ft=1.0, dropout=0.0, fuse_norm="none"))
+    plain = create_model(model_config("gisnet", dropout=0.0, fuse_norm="none"))
+    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    run = lambda m: m.apply(v, b, train=True, rngs={"dropout": jax.random.PRNGKey(7)})
+    assert np.abs(run(model) - run(plain)).max() > 1e-3
+    np.testing.assert_array_equal(model.apply(v, b), plain.apply(v, b))
+    with pytest.raises(ValueError, match="history noise"):
+        model_config("gisnet", hist_noise_ft=-1.0)
+
+
 def _mirrored_by_hand(b):
     """The batch's scenes mirrored in numpy: x negated, grid columns swapped, left <-> right."""
     neg = lambda a: np.asarray(a) * np.array([-1.0, 1.0], np.float32)

@@ -118,6 +118,10 @@ class ModelConfig:
     # columns flipped, left and right lane changes swapped) with probability 1/2, and the
     # prediction is mirrored back, so the loss is unchanged; not in the paper. "none": off
     augment: str = "none"
+    # in training, Gaussian noise of this standard deviation (ft) is added to every history
+    # point of the target and of its neighbours (each coordinate; the future is left as it
+    # is), so that no pathway can lean on the exact last positions; not in the paper. 0: off
+    hist_noise_ft: float = 0.0
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -142,6 +146,8 @@ class ModelConfig:
             raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
+        if not self.hist_noise_ft >= 0.0:
+            raise ValueError(f"history noise {self.hist_noise_ft} ft must be >= 0")
         if not 0.0 <= self.nbr_dropout < 1.0:
             raise ValueError(f"neighbour dropout {self.nbr_dropout} must be in [0, 1)")
         if self.maneuver_branches not in MANEUVER_BRANCHES:
@@ -195,6 +201,8 @@ class TrajectoryModel(nn.Module):
         if train and cfg.nbr_dropout > 0 and cfg.needs_neighbours:
             batch = batch._replace(nbr_mask=batch.nbr_mask & neighbour_keep(self.make_rng("dropout"), batch,
                                                                             cfg.nbr_dropout))
+        if train and cfg.hist_noise_ft > 0:
+            batch = noisy_histories(self.make_rng("dropout"), batch, cfg.hist_noise_ft)
         flip = None
         if train and cfg.augment == "mirror":
             flip = mirror_draw(self.make_rng("dropout"), batch)
@@ -293,6 +301,19 @@ def neighbour_keep(rng, batch, rate: float) -> Array:
     """[N] True for the neighbours that stay: one uniform draw per (sample, cell), from `rng`."""
     scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
     return _uniform_per_id(rng, batch.sample_index[scene] * 64 + batch.nbr_cell) >= rate
+
+
+def noisy_histories(rng, batch, sigma_ft: float):
+    """The batch with N(0, sigma_ft^2) added to every history coordinate of the targets and the
+    real neighbours. One draw per id (the sample, or the sample and the neighbour's cell), so
+    that the noise does not depend on where the batch put a scene."""
+    scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
+    nbr_ids = batch.sample_index[scene] * 64 + batch.nbr_cell + 1  # target rows keep 64 * id
+    draw = lambda ids, shape: jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(rng, i), shape))(ids)
+    hist = batch.hist + sigma_ft * draw(batch.sample_index * 64, batch.hist.shape[1:]).astype(batch.hist.dtype)
+    noise = sigma_ft * draw(nbr_ids, batch.nbr_hist.shape[1:]).astype(batch.nbr_hist.dtype)
+    nbr_hist = batch.nbr_hist + jnp.where(batch.nbr_mask[:, None, None], noise, 0.0)
+    return batch._replace(hist=hist, nbr_hist=nbr_hist)
 
 
 def _uniform_per_id(rng, ids: Array) -> Array:

@@ -52,6 +52,7 @@ class TrainConfig:
     nbr_fuse_init: str | None = None
     maneuver_branches: str | None = None
     nbr_encoder: str | None = None
+    hist_noise_ft: float | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -142,7 +143,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "hist_noise_ft": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun"}
@@ -223,6 +224,10 @@ ABLATION_FLAGS = (
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
     ("--nbr-dropout", "nbr_dropout", dict(type=float, help="in training, hide each neighbour from the social and "
                                                           "graph branches with this probability (default 0)")),
+    ("--hist-noise", "hist_noise_ft", dict(type=float, metavar="FT",
+                                           help="in training, add Gaussian noise of this standard deviation (ft) to "
+                                                "every history point of the target and its neighbours (not in the "
+                                                "paper; default 0)")),
     ("--augment", "augment", dict(choices=AUGMENTS, help="in training, mirror each scene across the target's lane "
                                                          "with probability 1/2 (not in the paper; default none)")),
     ("--maneuvers", "maneuvers", dict(_ON_OFF, help="with --head gaussian: CS-LSTM(M)'s maneuver head (3 lateral, 2 "
