@@ -300,7 +300,7 @@ def _zero_rows_after(init, rows: int):
 def neighbour_keep(rng, batch, rate: float) -> Array:
     """[N] True for the neighbours that stay: one uniform draw per (sample, cell), from `rng`."""
     scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
-    return _uniform_per_id(rng, batch.sample_index[scene] * 64 + batch.nbr_cell) >= rate
+    return _draw_per_id(rng, batch.sample_index[scene] * 64 + batch.nbr_cell) >= rate
 
 
 def noisy_histories(rng, batch, sigma_ft: float):
@@ -309,16 +309,16 @@ def noisy_histories(rng, batch, sigma_ft: float):
     that the noise does not depend on where the batch put a scene."""
     scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
     nbr_ids = batch.sample_index[scene] * 64 + batch.nbr_cell + 1  # target rows keep 64 * id
-    draw = lambda ids, shape: jax.vmap(lambda i: jax.random.normal(jax.random.fold_in(rng, i), shape))(ids)
-    hist = batch.hist + sigma_ft * draw(batch.sample_index * 64, batch.hist.shape[1:]).astype(batch.hist.dtype)
-    noise = sigma_ft * draw(nbr_ids, batch.nbr_hist.shape[1:]).astype(batch.nbr_hist.dtype)
+    draw = lambda ids, a: sigma_ft * _draw_per_id(rng, ids, jax.random.normal, a.shape[1:]).astype(a.dtype)
+    hist = batch.hist + draw(batch.sample_index * 64, batch.hist)
+    noise = draw(nbr_ids, batch.nbr_hist)
     nbr_hist = batch.nbr_hist + jnp.where(batch.nbr_mask[:, None, None], noise, 0.0)
     return batch._replace(hist=hist, nbr_hist=nbr_hist)
 
 
-def _uniform_per_id(rng, ids: Array) -> Array:
-    """One uniform draw per id, the same for the same id wherever it sits in the batch."""
-    return jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(rng, i)))(ids)
+def _draw_per_id(rng, ids: Array, sample=jax.random.uniform, shape=()) -> Array:
+    """One draw of `sample` (of `shape`) per id, the same for the same id wherever it sits in the batch."""
+    return jax.vmap(lambda i: sample(jax.random.fold_in(rng, i), shape))(ids)
 
 
 # the lateral classes keep, left, right as seen in the mirror
@@ -328,7 +328,7 @@ _MIRROR_LAT = [0, 2, 1]
 def mirror_draw(rng, batch) -> Array:
     """[B] True for the scenes that are mirrored: one draw per sample index, so that the
     choice does not depend on where the batch put the scene (or on the device layout)."""
-    return _uniform_per_id(rng, batch.sample_index) < 0.5
+    return _draw_per_id(rng, batch.sample_index) < 0.5
 
 
 def mirror_batch(batch, flip: Array):
