@@ -299,19 +299,23 @@ def _zero_rows_after(init, rows: int):
 
 def neighbour_keep(rng, batch, rate: float) -> Array:
     """[N] True for the neighbours that stay: one uniform draw per (sample, cell), from `rng`."""
+    return _draw_per_id(rng, _neighbour_ids(batch)) >= rate
+
+
+def _neighbour_ids(batch) -> Array:
+    """[N] 64 * the sample index of each neighbour's scene + its grid cell (< 39): an id that does
+    not depend on where the batch put the neighbour."""
     scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
-    return _draw_per_id(rng, batch.sample_index[scene] * 64 + batch.nbr_cell) >= rate
+    return batch.sample_index[scene] * 64 + batch.nbr_cell
 
 
 def noisy_histories(rng, batch, sigma_ft: float):
     """The batch with N(0, sigma_ft^2) added to every history coordinate of the targets and the
     real neighbours. One draw per id (the sample, or the sample and the neighbour's cell), so
     that the noise does not depend on where the batch put a scene."""
-    scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
-    nbr_ids = batch.sample_index[scene] * 64 + batch.nbr_cell + 1  # target rows keep 64 * id
     draw = lambda ids, a: sigma_ft * _draw_per_id(rng, ids, jax.random.normal, a.shape[1:]).astype(a.dtype)
     hist = batch.hist + draw(batch.sample_index * 64, batch.hist)
-    noise = draw(nbr_ids, batch.nbr_hist)
+    noise = draw(_neighbour_ids(batch) + 1, batch.nbr_hist)  # + 1: the target rows keep 64 * id
     nbr_hist = batch.nbr_hist + jnp.where(batch.nbr_mask[:, None, None], noise, 0.0)
     return batch._replace(hist=hist, nbr_hist=nbr_hist)
 
