@@ -53,7 +53,7 @@ def test_ema_parameters_follow_their_definition(prepared):
     b = small_batch(prepared[0], 8)
     model = create_model(model_config("cs_lstm", dropout=0.0))
     tx = make_optimizer(TrainConfig(schedule="constant"))
-    decay = 0.9
+    decay = 0.3  # the ramp (1 + t) / (10 + t) for t = 0, 1, 2, the decay itself from t = 3 on
     state = init_state(model, tx, b, 0, ema=decay)
     step = make_train_step(model, tx, ema=decay)
     ema = jax.tree.map(np.asarray, state.params)

@@ -259,7 +259,9 @@ TRAIN_FLAGS = (
     ("--schedule", "schedule", dict(choices=SCHEDULES, help="learning-rate schedule")),
     ("--warmup-steps", "warmup_steps", dict(type=int, help="linear warm-up steps of the cosine schedule")),
     ("--weight-decay", "weight_decay", dict(type=float, help="AdamW weight decay; 0 is plain Adam")),
-    ("--ema", "ema", dict(type=float, help="decay of the parameter average that is evaluated and saved; 0 is off")),
+    ("--ema", "ema", dict(type=float, help="decay of the parameter average that is evaluated and saved; 0 is off. "
+                                           "Update t uses min(EMA, (1 + t) / (10 + t)), which reaches EMA at "
+                                           "t = (10 EMA - 1) / (1 - EMA): 1,790 for 0.995")),
     ("--eval-batches", "eval_batches", dict(type=int, help="validation batches of 512 scenes per evaluation")),
     ("--seed", "seed", dict(type=int, help="random seed")),
     ("--eval-every", "eval_every", dict(type=int, help="steps between validation and checkpoints")),
