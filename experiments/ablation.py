@@ -29,7 +29,10 @@ def main(argv=None):
                    help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; all: {' '.join(VARIANTS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
     # recipe switches (--dropout, --nbr-dropout, ...) apply to every variant, under its own switches
-    add_flags(p, groups=("data", "ablation", "train"), exclude=("seed",))
+    add_flags(p, groups=("data", "ablation", "train"), exclude=("seed", "init_from"))
+    p.add_argument("--init-from", metavar="SWEEP", help="another sweep's --workdir: each run (but cv's) starts from "
+                                                       "the parameters of that sweep's run of the same variant and "
+                                                       "seed (fine-tuning; not in the paper)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
     part = p.add_mutually_exclusive_group()
     part.add_argument("--shard", type=_shard, metavar="I/N", help="train only every N-th (variant, seed) pair from "

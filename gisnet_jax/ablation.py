@@ -58,6 +58,9 @@ def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIAN
     """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable), then
     writes ablation.json and ablation.md.
 
+    With `base.init_from`, another sweep's folder, each run but cv's starts from the
+    parameters of that sweep's run of the same variant and seed (fine-tuning).
+
     `shard` = (i, n): train only every n-th (variant, seed) pair from the i-th, for job
     arrays; nothing is summarised (`merge_ablation` does that once every part is done)."""
     pairs = _pairs(variants, seeds)
@@ -70,10 +73,12 @@ def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIAN
         pairs = pairs[i::n]
     for v, seed in pairs:
         model, switches = VARIANTS[v]
-        cfg = dataclasses.replace(base, model=model, seed=seed, **switches)
+        wd = workdir / f"{v}-seed{seed}"
+        # a sweep's --init-from is a sweep: each run starts from its namesake there
+        init = None if base.init_from is None or model == "cv" else str(Path(base.init_from) / wd.name)
+        cfg = dataclasses.replace(base, model=model, seed=seed, init_from=init, **switches)
         if cfg.head != "gaussian":  # the NLL's weights do not concern a deterministic run (nor its name)
             cfg = dataclasses.replace(cfg, nll_beta=0.0)
-        wd = workdir / f"{v}-seed{seed}"
         log(f"{v} seed {seed}: {wd}")
         # a finished run is reused, an interrupted one resumed, a shorter one extended
         train_and_evaluate(cfg, wd, log=log, progress=progress)
@@ -100,7 +105,7 @@ def merge_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARI
     first = next(iter(runs.values()))[0]
     out = {"variants": summary, "seeds": list(seeds), "data": first["data"],
            "budget": {"max_steps": base.max_steps, "epochs": base.epochs, "batch_size": base.batch_size},
-           "options": first["options"]}
+           "options": {**first["options"], **({"init_from": str(base.init_from)} if base.init_from else {})}}
     write_json(workdir / "ablation.json", out)
     write_atomic_text(workdir / "ablation.md", ablation_markdown(out))
     return out

@@ -81,6 +81,11 @@ def _start(cmd, synth_dir, tmp_path):
         names = list(itertools.takewhile(lambda a: not a.startswith("--"), argv[argv.index("--models") + 1:]))
         assert names and set(names) <= set(VARIANTS), names
         argv += ["--models", "cv", names[-1]]
+        if "--init-from" in argv:  # the sweep it starts from, as README's command for it makes one
+            source = ["--workdir", argv[argv.index("--init-from") + 1], "--models", names[-1], "--data-dir", str(synth_dir)]
+            r = subprocess.run([sys.executable, "-m", "experiments.ablation", *source, *TINY["ablation"]],
+                               capture_output=True, text=True, cwd=tmp_path)
+            assert r.returncode == 0, r.stderr[-2000:]
     if script in ("train_ngsim", "ablation") and "--data-dir" not in argv:
         argv += ["--data-dir", str(synth_dir)]
     argv = [sys.executable if a == "python" else a for a in argv] + TINY[script]

@@ -22,7 +22,7 @@ import orbax.checkpoint as ocp
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.training.step import TrainState
 
-__all__ = ["CheckpointStore", "find_workdir", "open_checkpoint"]
+__all__ = ["CheckpointStore", "has_checkpoint", "find_workdir", "open_checkpoint"]
 
 _ITEMS = ("state", "meta")
 
@@ -112,6 +112,14 @@ class CheckpointStore:
         self.wait()
         self.latest.close()
         self.best.close()
+
+
+def has_checkpoint(workdir: str | Path) -> bool:
+    """Whether the workdir holds a latest checkpoint that its run would resume from."""
+    if not (Path(workdir) / "checkpoints" / "latest").is_dir():
+        return False
+    with CheckpointStore(workdir) as store:
+        return store.latest.latest_step() is not None
 
 
 def find_workdir(path: Path) -> Path:

@@ -99,12 +99,18 @@ class TrainConfig:
     # with the Gaussian head: beta-NLL's power (0: the plain NLL, as CS-LSTM trains); see
     # training/step.py's weighted_nll
     nll_beta: float = 0.0
+    # a training workdir whose best checkpoint's parameters (its average, when it kept one) and
+    # batch-norm statistics start this run, for fine-tuning on other data; the optimiser, the
+    # schedule and the average start afresh. Not in the paper (docs/recipe.md, section 16)
+    init_from: str | None = None
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
             raise GisnetError(f"unknown schedule {self.schedule!r}; valid: {', '.join(SCHEDULES)}")
         if self.nll_beta < 0:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
+        if self.init_from is not None and self.model == "cv":
+            raise GisnetError("--init-from: cv has no parameters to start from")
 
     def peak_lr(self) -> float:
         """The learning rate that the run uses: --lr, or the default."""
@@ -143,7 +149,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "hist_noise_ft": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun"}
@@ -278,6 +284,9 @@ TRAIN_FLAGS = (
                                                     "predicted ellipse area (sigma_x sigma_y sqrt(1 - rho^2)) to this "
                                                     "power, as beta-NLL does, so that the means of uncertain samples "
                                                     "learn as under MSE (not in CS-LSTM); 0 is the plain NLL")),
+    ("--init-from", "init_from", dict(metavar="WORKDIR", help="start from the parameters of this training run's best "
+                                                             "checkpoint (fine-tuning; the same model, trained on "
+                                                             "other data, for example); not in the paper")),
     ("--batch-shards", "batch_shards", dict(type=int, help="sub-batches per batch, each with its own neighbour "
                                                           "budget: one per device (default: --devices)")),
 )

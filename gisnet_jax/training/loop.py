@@ -30,15 +30,15 @@ from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_
 from gisnet_jax.interrupts import raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
 from gisnet_jax.models.factory import create_model, is_trainable
-from gisnet_jax.training.checkpoints import CheckpointStore
+from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint
 from gisnet_jax.training.config import TrainConfig, build_model
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
                                           plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
-                                      make_sharded_train_step, make_train_step, step_weights)
-from gisnet_jax.training.workdir import (check_workdir_config, record_extension, result_record, truncate_metrics,
-                                         write_run_config)
+                                      make_sharded_train_step, make_train_step, start_from, step_weights)
+from gisnet_jax.training.workdir import (check_workdir_config, initial_variables, record_extension, result_record,
+                                         truncate_metrics, write_run_config)
 
 __all__ = ["Run", "train_and_evaluate", "train_loop"]
 
@@ -89,16 +89,22 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     if len(train_idx) == 0 or len(test_idx) == 0:
         raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
-    if mode == "new" and primary:  # the workdir is made only once the data are known to be usable
-        write_run_config(workdir, config, mcfg, data_desc, spec)
-    if mode == "extend" and primary:
-        record_extension(workdir, config)
-    _barrier("workdir")
     total = total_steps(config, len(plan_global_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
                                                         spec, config.batch_shards)))
     tx = make_optimizer(config, total)
     example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
     state = init_state(model, tx, example, config.seed, config.ema)
+    if config.init_from is not None and is_trainable(mcfg) and (mode == "new" or not has_checkpoint(workdir)):
+        variables, changed = initial_variables(config.init_from, mcfg, eval_variables(state), example)
+        state = start_from(state, variables, tx)
+        log(f"starting from the parameters of {config.init_from}" + (f" (a model with other options: {changed})"
+                                                                     if changed else ""))
+    # the workdir is made only once the data and the starting parameters are known to be usable
+    if mode == "new" and primary:
+        write_run_config(workdir, config, mcfg, data_desc, spec)
+    if mode == "extend" and primary:
+        record_extension(workdir, config)
+    _barrier("workdir")
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
     shape = (f"batch {spec.batch_size}, neighbour budget {spec.nbr_budget}" if config.batch_shards == 1 else
              f"batch {config.batch_size} = {config.batch_shards} x ({spec.batch_size} scenes, {spec.nbr_budget} "

@@ -20,8 +20,8 @@ from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.models.gisnet import maneuver_classes
 from gisnet_jax.training.config import TrainConfig
 
-__all__ = ["TrainState", "init_state", "eval_variables", "masked_mse", "step_weights", "weighted_nll", "make_train_step",
-           "make_sharded_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
+__all__ = ["TrainState", "init_state", "start_from", "eval_variables", "masked_mse", "step_weights", "weighted_nll",
+           "make_train_step", "make_sharded_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
 
 
 @flax.struct.dataclass
@@ -44,6 +44,15 @@ def init_state(model, tx, example_batch, seed: int, ema: float = 0.0) -> TrainSt
     return TrainState(step=jnp.array(0, jnp.int32), params=params, ema_params=ema_params,
                       batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params),
                       rng=jax.random.fold_in(rng, 1))
+
+
+def start_from(state: TrainState, variables: dict, tx) -> TrainState:
+    """`state` at step 0 with `variables`' parameters and batch-norm statistics (its average,
+    when it keeps one, starts at them too) and a fresh optimiser state."""
+    params = jax.tree.map(jnp.asarray, variables["params"])
+    ema_params = jax.tree.map(jnp.copy, params) if jax.tree.leaves(state.ema_params) else {}
+    return state.replace(params=params, ema_params=ema_params, opt_state=tx.init(params),
+                         batch_stats=jax.tree.map(jnp.asarray, variables["batch_stats"]))
 
 
 def eval_variables(state: TrainState) -> dict:

@@ -11,6 +11,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from gisnet_jax.data.batching import iterate_batches
 from gisnet_jax.errors import ConfigMismatchError, GisnetError
 from gisnet_jax.evaluate import HORIZONS_S, evaluate_split, make_eval_step
@@ -122,6 +124,28 @@ def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, 
     return eval_variables(state), meta
 
 
+def initial_variables(init_from: str, mcfg, like: dict, example_batch) -> tuple[dict, str]:
+    """(variables, what differs): the variables that --init-from names, those of the best
+    checkpoint (else the latest) of that workdir, whose parameters and batch-norm statistics
+    must have the shapes of `like`, this run's own; and the model options in which that run
+    differs from this one ("" when none)."""
+    src = Path(init_from).expanduser()
+    src_config, src_mcfg = load_run_config(src)
+    if not is_trainable(mcfg) or not is_trainable(src_mcfg):
+        raise GisnetError(f"--init-from {init_from}: {mcfg.name if not is_trainable(mcfg) else src_mcfg.name} has no "
+                          "parameters to start from")
+    variables, _ = restore_variables(src, create_model(src_mcfg), src_config, example_batch)
+    shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
+    theirs = {k: shapes(variables.get(k, {})) for k in ("params", "batch_stats")}
+    ours = {k: shapes(like.get(k, {})) for k in ("params", "batch_stats")}
+    a, b = (json.loads(json.dumps(dataclasses.asdict(m))) for m in (src_mcfg, mcfg))  # as config.json has them
+    changed = "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(b) if a.get(k) != b.get(k))
+    if theirs != ours:
+        raise GisnetError(f"--init-from {init_from}: its model's parameters do not fit this run's model "
+                          f"({changed or 'another model definition'}); start from a run of the same model")
+    return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}, changed
+
+
 def record_extension(workdir: Path, config: TrainConfig) -> None:
     """config.json takes the new budget and lists the old one under "extended"; the shorter
     run's results.json is kept as results-<steps>-steps.json (it no longer describes the run)."""
@@ -168,7 +192,8 @@ def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res
             **({"rmse_m_by_context": {k: {"n": g["n"], "rmse_m": [round(float(v), 4) for v in g["rmse_m"]]}
                                       for k, g in res["rmse_m_by_context"].items()}}
                if "rmse_m_by_context" in res else {}),
-            "options": {**data_config.protocol().to_dict(), **config.model_overrides()},
+            "options": {**data_config.protocol().to_dict(), **config.model_overrides(),
+                        **({"init_from": config.init_from} if config.init_from is not None else {})},
             "variant": variant_name(config)}
 
 
