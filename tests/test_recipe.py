@@ -422,26 +422,28 @@ def test_a_gaussian_run_from_before_its_rate_rose_is_not_resumed_at_the_new_rate
 def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path):
     """--init-from: the new run's step 0 holds the source's best (averaged) parameters; with a
     rate of 0 they are what it saves. A sweep's runs each start from their namesake, cv from
-    nothing, and a source of another model is refused with what differs."""
+    nothing; a source of another model is refused with what differs, and leaves no workdir."""
     from gisnet_jax.ablation import run_ablation
     from gisnet_jax.data.batching import iterate_batches
     from gisnet_jax.errors import GisnetError
     from gisnet_jax.training import batch_spec, build_model, load_data
+    from gisnet_jax.training.workdir import initial_variables
 
     quiet = dict(log=lambda *a: None, progress=False)
-    tiny = TrainConfig(data_dir=str(synth_dir), batch_size=16, max_steps=10, eval_every=5, eval_batches=1,
+    tiny = TrainConfig(data_dir=str(synth_dir), batch_size=16, max_steps=6, eval_every=6, eval_batches=1,
                        eval_batch_size=256, patience=100)
-    run_ablation(tiny, tmp_path / "a", ["cv", "cs_lstm"], [0], **quiet)
+    run_ablation(tiny, tmp_path / "a", ["cs_lstm"], [0], **quiet)
     frozen = dataclasses.replace(tiny, lr=0.0, schedule="constant", warmup_steps=0, ema=0.0,
                                  init_from=str(tmp_path / "a"))
     res = run_ablation(frozen, tmp_path / "b", ["cv", "cs_lstm"], [0], **quiet)
     assert res["options"]["init_from"] == str(tmp_path / "a")
     saved = lambda v: json.loads((tmp_path / "b" / f"{v}-seed0" / "config.json").read_text())["config"]["init_from"]
-    assert saved("cv") is None and saved("cs_lstm") == str(tmp_path / "a" / "cs_lstm-seed0")
+    source_dir = str(tmp_path / "a" / "cs_lstm-seed0")
+    assert saved("cv") is None and saved("cs_lstm") == source_dir
 
     cfg = dataclasses.replace(tiny, model="cs_lstm")
     prep, _, _ = load_data(cfg, log=lambda *a: None)
-    _, model = build_model(cfg)
+    mcfg, model = build_model(cfg)
     example = next(iterate_batches(prep, prep.split_indices("test")[:1], batch_spec(prep, 256), shuffle=False))
     source, _ = restore_variables(tmp_path / "a" / "cs_lstm-seed0", model, cfg, example)
     started, _ = restore_variables(tmp_path / "b" / "cs_lstm-seed0", model, frozen, example)
@@ -450,14 +452,15 @@ def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(fresh.params),
                                                         jax.tree.leaves(source["params"])))
 
-    lines = []  # a source whose options differ where no shape does is taken, and the log says so
-    train_and_evaluate(dataclasses.replace(cfg, dropout=0.3, max_steps=5, init_from=str(tmp_path / "a" / "cs_lstm-seed0")),
-                       tmp_path / "e", log=lines.append, progress=False)
-    assert any(str(line).endswith("(a model with other options: dropout: 0.1 there, 0.3 here)") for line in lines)
-    other = dataclasses.replace(tiny, model="v_lstm", init_from=str(tmp_path / "a" / "cs_lstm-seed0"))
+    # a source whose options differ where no shape does is taken, and what differs is said
+    taken, changed = initial_variables(source_dir, model_config("cs_lstm", dropout=0.3), source, example)
+    assert changed == "dropout: 0.1 there, 0.3 here"
+    jax.tree.map(np.testing.assert_array_equal, taken["params"], source["params"])
+    other = dataclasses.replace(tiny, model="v_lstm", init_from=source_dir)
     with pytest.raises(GisnetError, match=r"--init-from .*cs_lstm-seed0: its model's parameters do not fit .*social"):
         train_and_evaluate(other, tmp_path / "c", **quiet)
+    assert not (tmp_path / "c").exists()
     with pytest.raises(GisnetError, match="cv has no parameters"):
-        TrainConfig(model="cv", init_from=str(tmp_path / "a" / "cs_lstm-seed0"))
+        TrainConfig(model="cv", init_from=source_dir)
     with pytest.raises(GisnetError, match="no config.json"):
-        train_and_evaluate(dataclasses.replace(other, init_from=str(tmp_path / "nowhere")), tmp_path / "d", **quiet)
+        initial_variables(str(tmp_path / "nowhere"), mcfg, source, example)
