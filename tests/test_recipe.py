@@ -464,3 +464,5 @@ def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path
         TrainConfig(model="cv", init_from=source_dir)
     with pytest.raises(GisnetError, match="no config.json"):
         initial_variables(str(tmp_path / "nowhere"), mcfg, source, example)
+    with pytest.raises(GisnetError, match="a run of cv, which has no parameters"):
+        initial_variables(str(tmp_path / "b" / "cv-seed0"), mcfg, source, example)

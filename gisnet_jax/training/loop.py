@@ -94,7 +94,7 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
     tx = make_optimizer(config, total)
     example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
     state = init_state(model, tx, example, config.seed, config.ema)
-    if config.init_from is not None and is_trainable(mcfg) and (mode == "new" or not has_checkpoint(workdir)):
+    if config.init_from is not None and (mode == "new" or not has_checkpoint(workdir)):
         variables, changed = initial_variables(config.init_from, mcfg, eval_variables(state), example)
         state = start_from(state, variables, tx)
         log(f"starting from the parameters of {config.init_from}" + (f" (a model with other options: {changed})"

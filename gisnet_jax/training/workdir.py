@@ -84,8 +84,7 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     # is the same run (the way to resume it once the default has changed), and so is a switch
     # given there that the model's default now is: what counts is the model they resolve to
     was = config_from_dict(saved["model_config"]) if "model_config" in saved else None
-    as_json = lambda m: json.loads(json.dumps(dataclasses.asdict(m)))
-    old_m, new_m = (as_json(was), as_json(build_model(config)[0])) if was is not None else (None, None)
+    old_m, new_m = (_as_json(was), _as_json(build_model(config)[0])) if was is not None else (None, None)
     same_model = was is not None and old_m == new_m
     diff = [k for k in diff if not (k in ABLATION_FIELDS and (same_model or (
         old.get(k) is None and was is not None and getattr(was, k) == new.get(k))))]
@@ -104,6 +103,11 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
         raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
                                   "or the same options to resume (a larger --max-steps or --epochs extends it)")
     return "extend" if extend else "resume"
+
+
+def _as_json(mcfg) -> dict:
+    """A model config as config.json holds it (tuples as lists), so that two compare alike."""
+    return json.loads(json.dumps(dataclasses.asdict(mcfg)))
 
 
 def write_run_config(workdir: Path, config: TrainConfig, mcfg, data_desc: str, spec) -> None:
@@ -131,14 +135,13 @@ def initial_variables(init_from: str, mcfg, like: dict, example_batch) -> tuple[
     differs from this one ("" when none)."""
     src = Path(init_from).expanduser()
     src_config, src_mcfg = load_run_config(src)
-    if not is_trainable(mcfg) or not is_trainable(src_mcfg):
-        raise GisnetError(f"--init-from {init_from}: {mcfg.name if not is_trainable(mcfg) else src_mcfg.name} has no "
-                          "parameters to start from")
+    if not is_trainable(src_mcfg):  # this run's own model is checked by TrainConfig
+        raise GisnetError(f"--init-from {init_from}: a run of {src_mcfg.name}, which has no parameters to start from")
     variables, _ = restore_variables(src, create_model(src_mcfg), src_config, example_batch)
     shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
     theirs = {k: shapes(variables.get(k, {})) for k in ("params", "batch_stats")}
     ours = {k: shapes(like.get(k, {})) for k in ("params", "batch_stats")}
-    a, b = (json.loads(json.dumps(dataclasses.asdict(m))) for m in (src_mcfg, mcfg))  # as config.json has them
+    a, b = _as_json(src_mcfg), _as_json(mcfg)
     changed = "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(b) if a.get(k) != b.get(k))
     if theirs != ours:
         raise GisnetError(f"--init-from {init_from}: its model's parameters do not fit this run's model "
