@@ -105,7 +105,7 @@ def merge_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARI
     first = next(iter(runs.values()))[0]
     out = {"variants": summary, "seeds": list(seeds), "data": first["data"],
            "budget": {"max_steps": base.max_steps, "epochs": base.epochs, "batch_size": base.batch_size},
-           "options": {**first["options"], **({"init_from": str(base.init_from)} if base.init_from else {})}}
+           "options": {**first["options"], **({"init_from": base.init_from} if base.init_from is not None else {})}}
     write_json(workdir / "ablation.json", out)
     write_atomic_text(workdir / "ablation.md", ablation_markdown(out))
     return out

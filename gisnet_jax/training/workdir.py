@@ -139,14 +139,14 @@ def initial_variables(init_from: str, mcfg, like: dict, example_batch) -> tuple[
         raise GisnetError(f"--init-from {init_from}: a run of {src_mcfg.name}, which has no parameters to start from")
     variables, _ = restore_variables(src, create_model(src_mcfg), src_config, example_batch)
     shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
-    theirs = {k: shapes(variables.get(k, {})) for k in ("params", "batch_stats")}
+    theirs = {k: shapes(variables[k]) for k in ("params", "batch_stats")}  # eval_variables: both keys
     ours = {k: shapes(like.get(k, {})) for k in ("params", "batch_stats")}
     a, b = _as_json(src_mcfg), _as_json(mcfg)
     changed = "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(b) if a.get(k) != b.get(k))
     if theirs != ours:
         raise GisnetError(f"--init-from {init_from}: its model's parameters do not fit this run's model "
                           f"({changed or 'another model definition'}); start from a run of the same model")
-    return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}, changed
+    return variables, changed
 
 
 def record_extension(workdir: Path, config: TrainConfig) -> None:
