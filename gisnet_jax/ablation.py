@@ -137,7 +137,8 @@ def _summarise(runs: dict) -> dict:
                                            .mean(0).round(4).tolist()} for part in rs[0]["rmse_m_components"]}
         if all("rmse_m_by_context" in r for r in rs):
             out[v]["context"] = {}
-            for group in rs[0]["rmse_m_by_context"]:
+            # the groups every run has (runs scored before a group was added lack it)
+            for group in (g for g in rs[0]["rmse_m_by_context"] if all(g in r["rmse_m_by_context"] for r in rs)):
                 a = np.array([r["rmse_m_by_context"][group]["rmse_m"] for r in rs])
                 out[v]["context"][group] = {"n": rs[0]["rmse_m_by_context"][group]["n"],
                                             "mean_rmse_m": a.mean(0).round(4).tolist(),
@@ -182,13 +183,15 @@ def ablation_markdown(res: dict) -> str:
     ctx = {v: x["context"] for v, x in res["variants"].items() if "context" in x}
     if ctx:
         first = next(iter(ctx.values()))  # every variant scores the same test samples
+        groups = [g for g in first if all(g in c for c in ctx.values())]
         lines += ["", "By scene context (the neighbours in the sample's grid; a leader: ahead in the target's own "
-                  "lane): RMSE (m) at 1 s / 5 s, mean over seeds:", "",
-                  "| variant | " + " | ".join(f"{g} ({first[g]['n']:,})" for g in first) + " |",
-                  "| --- |" + " --- |" * len(first)]
+                  "lane; the target's speed over the last second of its history): RMSE (m) at 1 s / 5 s, mean over "
+                  "seeds:", "",
+                  "| variant | " + " | ".join(f"{g} ({first[g]['n']:,})" for g in groups) + " |",
+                  "| --- |" + " --- |" * len(groups)]
         for v, c in ctx.items():
             lines.append(f"| {v} | " + " | ".join(f"{c[g]['mean_rmse_m'][0]:.2f} / {c[g]['mean_rmse_m'][-1]:.2f}"
-                                                 for g in first) + " |")
+                                                 for g in groups) + " |")
     man = {v: x for v, x in res["variants"].items() if "mean_lateral_accuracy" in x}
     if man:
         lines += ["", "Maneuver modes: accuracy of the maneuver head (mean over seeds), and the smallest average "

@@ -38,8 +38,12 @@ PUBLISHED = {
     "GISNet": (0.33, 0.83, 1.42, 2.14, 3.23),
 }
 # the scene contexts of `rmse_m_by_context`: how many neighbours stand in the sample's grid,
-# and whether one of them is a leader (ahead of the target in its own lane)
-CONTEXT_GROUPS = ("no neighbours", "1-2 neighbours", "3+ neighbours", "leader in grid", "no leader in grid")
+# whether one of them is a leader (ahead of the target in its own lane), and the traffic state:
+# the target's speed along the road over the last second of its history (queue, transition,
+# free flow), in m/s
+SPEED_EDGES_MPS = (5.0, 15.0)
+CONTEXT_GROUPS = ("no neighbours", "1-2 neighbours", "3+ neighbours", "leader in grid", "no leader in grid",
+                  "target < 5 m/s", "target 5-15 m/s", "target >= 15 m/s")
 
 DISPLAY = {"cv": "CV", "v_lstm": "V-LSTM", "s_lstm": "S-LSTM", "cs_lstm": "CS-LSTM", "nls_lstm": "NLS-LSTM",
            "gisnet": "GISNet"}
@@ -79,7 +83,7 @@ def nll_ft_to_m(nll_ft):
 
 
 def context_groups(batch) -> jax.Array:
-    """[B, 5] booleans: which of CONTEXT_GROUPS each scene of the batch belongs to (the
+    """[B, 8] booleans: which of CONTEXT_GROUPS each scene of the batch belongs to (the
     neighbours that the batch gives the model; padding scenes belong to none)."""
     b = batch.hist.shape[0]
     scene = jnp.where(batch.nbr_mask, batch.nbr_scene, b)
@@ -88,7 +92,11 @@ def context_groups(batch) -> jax.Array:
     # cell = 13 * column + row; column 1 is the target's lane, rows above the middle lie ahead
     ahead = batch.nbr_mask & (batch.nbr_cell // GRID_ROWS == 1) & (batch.nbr_cell % GRID_ROWS > GRID_ROWS // 2)
     lead = per_scene(ahead) > 0
-    groups = jnp.stack([n == 0, (n >= 1) & (n <= 2), n >= 3, lead, ~lead], -1)
+    # history points are 0.2 s apart and the last one is at t, so 5 points span the last second
+    speed = (batch.hist[:, -1, 1] - batch.hist[:, -6, 1]) * FT_TO_M
+    slow, fast = SPEED_EDGES_MPS
+    groups = jnp.stack([n == 0, (n >= 1) & (n <= 2), n >= 3, lead, ~lead,
+                        speed < slow, (speed >= slow) & (speed < fast), speed >= fast], -1)
     return groups & batch.sample_mask[:, None]
 
 
@@ -245,8 +253,9 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
                 extra += f"| {name} | {part} | " + " | ".join(f"{v:.2f}" for v in vals) + " |\n"
     ctx = [r for r in rows if "rmse_m_by_context" in r]
     if ctx:  # where the neighbour branches have something to see
-        extra += ("\nRMSE (m) by scene context: the number of neighbours in the sample's grid, and whether one of "
-                  "them is a leader (ahead in the target's own lane):\n\n"
+        extra += ("\nRMSE (m) by scene context: the number of neighbours in the sample's grid, whether one of "
+                  "them is a leader (ahead in the target's own lane), and the target's speed over the last second "
+                  "of its history:\n\n"
                   "| model | context | samples | 1 s | 2 s | 3 s | 4 s | 5 s |\n"
                   "| --- | --- | --- | --- | --- | --- | --- | --- |\n")
         for r in ctx:

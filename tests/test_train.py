@@ -413,8 +413,9 @@ def test_bench_writes_its_figures_when_the_reference_cannot_run(tmp_path):
 
 
 def test_rmse_by_scene_context_partitions_the_samples(prepared):
-    """rmse_m_by_context: the neighbour groups split the samples, so do leader / no leader,
-    each group's RMSE is that of its samples' predictions, and the groups follow the grid cells."""
+    """rmse_m_by_context: the neighbour groups split the samples, so do leader / no leader and
+    the target's speed, each group's RMSE is that of its samples' predictions, and the groups
+    follow the grid cells and the history's last second."""
     from gisnet_jax.evaluate import CONTEXT_GROUPS, evaluate_split, make_eval_step, rmse_from_predictions
     from gisnet_jax.models import create_model
     from gisnet_jax.training import batch_spec
@@ -428,10 +429,13 @@ def test_rmse_by_scene_context_partitions_the_samples(prepared):
     cnt = prep.nbr_ptr[ids + 1] - prep.nbr_ptr[ids]
     lead = np.array([np.any((c // 13 == 1) & (c % 13 > 6))
                      for c in (prep.nbr_cell[prep.nbr_ptr[i]:prep.nbr_ptr[i + 1]] for i in ids)])
+    rows = prep.s_row[ids].astype(np.int64)  # the target's frame at t; 5 frames of 0.2 s before it
+    speed = (prep.y[rows] - prep.y[rows - 10]) * 0.3048  # m over the last second
     members = {"no neighbours": cnt == 0, "1-2 neighbours": (cnt >= 1) & (cnt <= 2), "3+ neighbours": cnt >= 3,
-               "leader in grid": lead, "no leader in grid": ~lead}
+               "leader in grid": lead, "no leader in grid": ~lead, "target < 5 m/s": speed < 5,
+               "target 5-15 m/s": (speed >= 5) & (speed < 15), "target >= 15 m/s": speed >= 15}
     assert sum(by[g]["n"] for g in CONTEXT_GROUPS[:3]) == res["n"] == by["leader in grid"]["n"] + \
-        by["no leader in grid"]["n"]
+        by["no leader in grid"]["n"] == sum(by[g]["n"] for g in CONTEXT_GROUPS[5:])
     for group, sel in members.items():
         assert sel.any(), group  # the small synthetic set has scenes of every kind
         assert by[group]["n"] == sel.sum(), group
