@@ -340,3 +340,54 @@ def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(n
     assert np.abs(np.asarray(state.params["fuse"]["kernel"][live:])).max() > 0
     v1 = {"params": state.params, "batch_stats": state.batch_stats}
     assert np.abs(np.asarray(model.apply(v1, b)) - np.asarray(model.apply(v1, moved))).max() > 1e-4
+
+
+def test_the_occupancy_social_conv_averages_each_window_over_its_vehicles():
+    """--social-norm occupancy: each window of the first convolution is the mean, over its
+    occupied cells, of what the CS-LSTM convolution sums, plus the bias; an empty window is
+    zero. So a scene's features stay put when every vehicle of a window is copied into that
+    window's empty cells, where the sum's grow."""
+    import flax.linen as nn
+
+    from gisnet_jax.models.social import ConvSocial, PartialConv
+
+    rng = np.random.default_rng(0)
+    occ = (rng.random((4, 13, 3, 1)) < 0.3).astype(np.float32)
+    occ[0] = 0.0  # a scene without neighbours
+    grid = rng.normal(size=(4, 13, 3, 8)).astype(np.float32) * occ
+    conv = PartialConv(5, (3, 3))
+    v = conv.init(jax.random.PRNGKey(0), grid, occ)
+    v = {"params": {**v["params"], "bias": jnp.arange(5.0)}}
+    out, valid = conv.apply(v, grid, occ)
+    k, bias = np.asarray(v["params"]["kernel"]), np.arange(5.0)
+    for s in range(4):
+        for r in range(11):
+            cells = [(r + i, j) for i in range(3) for j in range(3) if occ[s, r + i, j, 0]]
+            assert valid[s, r, 0, 0] == (len(cells) > 0)
+            if cells:
+                want = sum(grid[s, a, c] @ k[a - r, c] for a, c in cells) / len(cells) + bias
+                np.testing.assert_allclose(out[s, r, 0], want, rtol=1e-5, atol=1e-5)
+    # the same kernel and bias as a flax Conv: CS-LSTM's sum, where a window holds one vehicle
+    one = np.zeros_like(occ)
+    one[:, 6, 1] = 1.0
+    summed = nn.Conv(5, (3, 3), padding="VALID").apply(v, grid * one)
+    np.testing.assert_allclose(conv.apply(v, grid * one, one)[0][:, 4:7], summed[:, 4:7], rtol=1e-5, atol=1e-5)
+    # one vehicle type everywhere: the social features of a full grid equal those of one vehicle
+    enc = rng.normal(size=(8,)).astype(np.float32)
+    net = ConvSocial(norm="occupancy")
+    full, lone = np.ones((1, 13, 3, 1), np.float32), one[:1]
+    nv = net.init(jax.random.PRNGKey(1), full * enc, full)
+    const = {"params": jax.tree.map(lambda x: x, nv["params"])}
+    # a kernel that is the same at every offset sees no difference between one copy and nine
+    for layer in ("conv3x3", "conv3x1"):
+        kk = const["params"][layer]["kernel"]
+        const["params"][layer]["kernel"] = jnp.broadcast_to(kk[:1, :1], kk.shape)
+    f_full = net.apply(const, full * enc, full)
+    f_sum = ConvSocial().apply(const, full * enc)
+    f_lone_sum = ConvSocial().apply(const, lone * enc)
+    assert np.abs(np.asarray(f_full)).max() > 0
+    mid = net.apply(const, lone * enc, lone).reshape(5, 16)[2]  # the pooled row around the vehicle
+    np.testing.assert_allclose(np.asarray(f_full).reshape(5, 16)[2], mid, rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(f_sum) - np.asarray(f_lone_sum)).max() > 1e-3  # the sum's features move
+    with pytest.raises(ValueError, match="valid: sum, occupancy"):
+        model_config("cs_lstm", social_norm="mean")

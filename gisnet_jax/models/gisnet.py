@@ -22,7 +22,8 @@ from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
 from gisnet_jax.models.graph import GCN
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
-from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial, NonLocalAttention, social_grid
+from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
+                                     social_grid)
 
 Array = jax.Array
 
@@ -122,6 +123,10 @@ class ModelConfig:
     # point of the target and of its neighbours (each coordinate; the future is left as it
     # is), so that no pathway can lean on the exact last positions; not in the paper. 0: off
     hist_noise_ft: float = 0.0
+    # the social conv's windows: "sum" (CS-LSTM) or "occupancy" (a partial convolution that
+    # averages over the occupied cells, so dense scenes stay in the range of sparse ones; not
+    # in the paper; docs/recipe.md, section 17)
+    social_norm: str = "sum"
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -146,6 +151,8 @@ class ModelConfig:
             raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
+        if self.social_norm not in SOCIAL_NORMS:
+            raise ValueError(f"unknown social normalisation {self.social_norm!r}; valid: {', '.join(SOCIAL_NORMS)}")
         if not self.hist_noise_ft >= 0.0:
             raise ValueError(f"history noise {self.hist_noise_ft} ft must be >= 0")
         if not 0.0 <= self.nbr_dropout < 1.0:
@@ -224,8 +231,14 @@ class TrajectoryModel(nn.Module):
             feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
         if cfg.social in ("conv", "fc"):
             grid = social_grid(nbr_enc, batch.nbr_cell, batch.nbr_scene, batch.nbr_mask, b)
-            net = ConvSocial(name="social") if cfg.social == "conv" else FCSocial(name="social")
-            feats.append(net(grid))
+            if cfg.social == "fc":
+                feats.append(FCSocial(name="social")(grid))
+            elif cfg.social_norm == "sum":
+                feats.append(ConvSocial(name="social")(grid))
+            else:
+                ones = jnp.ones((nbr_enc.shape[0], 1), nbr_enc.dtype)
+                occupied = social_grid(ones, batch.nbr_cell, batch.nbr_scene, batch.nbr_mask, b)
+                feats.append(ConvSocial(norm=cfg.social_norm, name="social")(grid, occupied))
         elif cfg.social == "attention":
             feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
                                                           batch.nbr_mask))

@@ -17,9 +17,10 @@ from gisnet_jax.models.encoder import leaky_relu
 
 Array = jax.Array
 
-__all__ = ["social_grid", "ConvSocial", "FCSocial", "NonLocalAttention"]
+__all__ = ["social_grid", "ConvSocial", "PartialConv", "FCSocial", "NonLocalAttention", "SOCIAL_NORMS"]
 
 GRID_ROWS, GRID_COLS = 13, 3
+SOCIAL_NORMS = ("sum", "occupancy")
 
 
 def social_grid(nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Array, n_scenes: int) -> Array:
@@ -37,17 +38,50 @@ def social_grid(nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Arr
 
 
 class ConvSocial(nn.Module):
-    """Conv social pooling: [B, 13, 3, C] -> x_social [B, 5 * conv2] (80 by default)."""
+    """Conv social pooling: [B, 13, 3, C] -> x_social [B, 5 * conv2] (80 by default).
+
+    `norm`: "sum" (CS-LSTM): each convolution sums over the cells of its window, so its
+    output grows with the number of vehicles there. "occupancy" (not in CS-LSTM): a partial
+    convolution; each window's weighted sum is divided by the number of occupied cells in it
+    (of valid positions, for the second convolution), the bias added after, and a window with
+    nothing in it gives zeros. In the first convolution a window with one vehicle computes what
+    "sum" computes and a denser one averages its vehicles' terms, so the features stay in the
+    range that sparse training scenes set. Needs `occupied` [B, 13, 3, 1] (1 where a cell holds
+    a vehicle)."""
 
     conv1: int = 64
     conv2: int = 16
+    norm: str = "sum"
 
     @nn.compact
-    def __call__(self, grid: Array) -> Array:
-        x = leaky_relu(nn.Conv(self.conv1, (3, 3), padding="VALID", name="conv3x3")(grid))  # 11 x 1
-        x = leaky_relu(nn.Conv(self.conv2, (3, 1), padding="VALID", name="conv3x1")(x))  # 9 x 1
+    def __call__(self, grid: Array, occupied: Array | None = None) -> Array:
+        if self.norm == "sum":
+            x = leaky_relu(nn.Conv(self.conv1, (3, 3), padding="VALID", name="conv3x3")(grid))  # 11 x 1
+            x = leaky_relu(nn.Conv(self.conv2, (3, 1), padding="VALID", name="conv3x1")(x))  # 9 x 1
+        else:
+            x, valid = PartialConv(self.conv1, (3, 3), name="conv3x3")(grid, occupied)
+            x, valid = PartialConv(self.conv2, (3, 1), name="conv3x1")(leaky_relu(x) * valid, valid)
+            x = leaky_relu(x) * valid
         x = nn.max_pool(x, (2, 1), strides=(2, 1), padding=((1, 1), (0, 0)))  # 5 x 1
         return x.reshape(x.shape[0], -1)
+
+
+class PartialConv(nn.Module):
+    """A VALID convolution normalised by the valid inputs of its window: (x, valid [.., 1]) ->
+    (out, out's validity). The bias is added after the division; a window without a valid
+    input gives validity 0 (the caller zeroes it)."""
+
+    features: int
+    window: tuple
+
+    @nn.compact
+    def __call__(self, x: Array, valid: Array) -> tuple[Array, Array]:
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), self.window + (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        conv = lambda a, k: jax.lax.conv_general_dilated(a, k, (1, 1), "VALID",
+                                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        count = conv(valid, jnp.ones(self.window + (1, 1), valid.dtype))
+        return conv(x, kernel.astype(x.dtype)) / jnp.maximum(count, 1.0) + bias, (count > 0).astype(x.dtype)
 
 
 class FCSocial(nn.Module):

@@ -16,6 +16,7 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
 from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_ENCODERS,
                                      NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
+from gisnet_jax.models.social import SOCIAL_NORMS
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
 
@@ -53,6 +54,7 @@ class TrainConfig:
     maneuver_branches: str | None = None
     nbr_encoder: str | None = None
     hist_noise_ft: float | None = None
+    social_norm: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -149,7 +151,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "hist_noise_ft": None, "social_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun"}
@@ -217,6 +219,10 @@ ABLATION_FLAGS = (
     ("--nbr-encoder", "nbr_encoder", dict(choices=NBR_ENCODERS, help="the LSTM of the neighbours' histories: "
                                                                      "shared with the target's (paper, default) or a "
                                                                      "separate one of the same size (not in the paper)")),
+    ("--social-norm", "social_norm", dict(choices=SOCIAL_NORMS, help="the social conv's windows: sum (CS-LSTM, "
+                                                                     "default) or occupancy (averaged over the "
+                                                                     "occupied cells, so that dense scenes stay in "
+                                                                     "the range of sparse ones; not in the paper)")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
     ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, "
