@@ -391,3 +391,4 @@ def test_the_occupancy_social_conv_averages_each_window_over_its_vehicles():
     assert np.abs(np.asarray(f_sum) - np.asarray(f_lone_sum)).max() > 1e-3  # the sum's features move
     with pytest.raises(ValueError, match="valid: sum, occupancy"):
         model_config("cs_lstm", social_norm="mean")
+    assert model_config("v_lstm", social_norm="occupancy").social_norm == "sum"  # no grid to average

@@ -125,7 +125,7 @@ class ModelConfig:
     hist_noise_ft: float = 0.0
     # the social conv's windows: "sum" (CS-LSTM) or "occupancy" (a partial convolution that
     # averages over the occupied cells, so dense scenes stay in the range of sparse ones; not
-    # in the paper; docs/recipe.md, section 17)
+    # in the paper; docs/recipe.md, section 17). Without the conv grid it is "sum", recorded so
     social_norm: str = "sum"
 
     def __post_init__(self):
@@ -162,6 +162,8 @@ class ModelConfig:
                              f"{', '.join(MANEUVER_BRANCHES)}")
         if self.nbr_fuse_init == "zero_info" and (not self.use_info or self.name == "cv"):  # nothing to silence
             object.__setattr__(self, "nbr_fuse_init", "lecun")
+        if self.social != "conv":  # no conv windows to average
+            object.__setattr__(self, "social_norm", "sum")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
             object.__setattr__(self, "maneuver_branches", "labelled")
         if self.maneuvers and self.head != "gaussian":
