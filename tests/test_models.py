@@ -376,12 +376,10 @@ def test_the_occupancy_social_conv_averages_each_window_over_its_vehicles():
     enc = rng.normal(size=(8,)).astype(np.float32)
     net = ConvSocial(norm="occupancy")
     full, lone = np.ones((1, 13, 3, 1), np.float32), one[:1]
-    nv = net.init(jax.random.PRNGKey(1), full * enc, full)
-    const = {"params": jax.tree.map(lambda x: x, nv["params"])}
+    params = net.init(jax.random.PRNGKey(1), full * enc, full)["params"]
     # a kernel that is the same at every offset sees no difference between one copy and nine
-    for layer in ("conv3x3", "conv3x1"):
-        kk = const["params"][layer]["kernel"]
-        const["params"][layer]["kernel"] = jnp.broadcast_to(kk[:1, :1], kk.shape)
+    const = {"params": {layer: {"bias": p["bias"], "kernel": jnp.broadcast_to(p["kernel"][:1, :1], p["kernel"].shape)}
+                        for layer, p in params.items()}}
     f_full = net.apply(const, full * enc, full)
     f_sum = ConvSocial().apply(const, full * enc)
     f_lone_sum = ConvSocial().apply(const, lone * enc)

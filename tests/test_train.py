@@ -429,7 +429,7 @@ def test_rmse_by_scene_context_partitions_the_samples(prepared):
     cnt = prep.nbr_ptr[ids + 1] - prep.nbr_ptr[ids]
     lead = np.array([np.any((c // 13 == 1) & (c % 13 > 6))
                      for c in (prep.nbr_cell[prep.nbr_ptr[i]:prep.nbr_ptr[i + 1]] for i in ids)])
-    rows = prep.s_row[ids].astype(np.int64)  # the target's frame at t; 5 frames of 0.2 s before it
+    rows = prep.s_row[ids].astype(np.int64)  # the target's row at t; rows are 0.1 s frames, so t - 1 s is 10 back
     speed = (prep.y[rows] - prep.y[rows - 10]) * 0.3048  # m over the last second
     members = {"no neighbours": cnt == 0, "1-2 neighbours": (cnt >= 1) & (cnt <= 2), "3+ neighbours": cnt >= 3,
                "leader in grid": lead, "no leader in grid": ~lead, "target < 5 m/s": speed < 5,
