@@ -163,12 +163,14 @@ def test_maneuver_weight_scales_the_classification_loss_only(prepared):
     for w in (1.0, 3.0):
         new, _ = make_train_step(model, tx, maneuver_weight=w)(init_state(model, tx, b, 0), b)
         moved[w] = jax.tree.map(lambda a, p: np.asarray(a) - p, new.params, before)
+    # an update is a difference of two float32 parameters: exact to a few of their ulps
+    ulps = lambda p: 4 * np.spacing(np.abs(p).max())
     for head in ("lat_head", "lon_head"):
         g1 = moved[1.0][head]["kernel"]
         assert np.abs(g1).max() > 1e-6
-        np.testing.assert_allclose(moved[3.0][head]["kernel"], 3.0 * g1, rtol=1e-4, atol=1e-8)
+        np.testing.assert_allclose(moved[3.0][head]["kernel"], 3.0 * g1, rtol=1e-4, atol=ulps(before[head]["kernel"]))
     np.testing.assert_allclose(moved[3.0]["decoder"]["out"]["kernel"], moved[1.0]["decoder"]["out"]["kernel"],
-                               rtol=1e-5, atol=1e-8)
+                               rtol=1e-5, atol=ulps(before["decoder"]["out"]["kernel"]))
 
 
 def _half_mislabelled(prepared, model):
@@ -245,7 +247,7 @@ def test_the_likeliest_mode_default_names_new_maneuver_runs_only():
     assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest"
     # one decoder: the field is recorded as "labelled" whatever is asked, and names do not move
     assert model_config("gisnet", maneuver_branches="labelled_and_likeliest").maneuver_branches == "labelled"
-    assert TrainConfig().run_name() == "gisnet-6d45084c"  # README's default run
+    assert TrainConfig().run_name() == "gisnet-706b8185"  # README's default run
     # a maneuver run at the new default cannot meet one trained on the labelled branch alone
     man = dict(head="gaussian", maneuvers=True)
     assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest").run_name()

@@ -329,18 +329,51 @@ def test_old_workdirs_keep_the_unweighted_loss_they_were_trained_with():
     assert VARIANTS["gisnet-paper_recipe"][1]["step_weight_power"] == 0.0
 
 
-def test_the_target_velocity_default_names_new_runs_and_leaves_old_ones_as_they_were():
+def test_a_model_saved_before_the_encoder_input_existed_is_rebuilt_with_positions():
     from gisnet_jax.ablation import VARIANTS
     from gisnet_jax.models.factory import config_from_dict
 
-    assert model_config("gisnet").enc_input == "position_target_velocity"  # docs/recipe.md, section 9
     # an old workdir's model, saved before the field existed, is rebuilt with positions only
     old_model = {k: v for k, v in dataclasses.asdict(model_config("gisnet")).items() if k != "enc_input"}
     assert config_from_dict(old_model).enc_input == "position"
-    # the default run is named as if the flag were given, so it cannot meet an old default run
-    assert TrainConfig().run_name() == TrainConfig(enc_input="position_target_velocity").run_name()
-    assert TrainConfig().run_name() != TrainConfig(enc_input="position").run_name()
     assert VARIANTS["gisnet-paper_recipe"][1]["enc_input"] == "position"
+
+
+def test_the_relative_velocity_and_averaged_grid_defaults_name_new_runs_and_leave_v_lstm_as_it_was():
+    from gisnet_jax.ablation import VARIANTS
+
+    for name in ("gisnet", "cs_lstm"):  # docs/recipe.md, section 17
+        m = model_config(name)
+        assert (m.enc_input, m.social_norm) == ("position_relative_velocity", "occupancy")
+        # named as if both flags were given, so a new default run never meets an old one's workdir
+        given = TrainConfig(model=name, enc_input="position_relative_velocity", social_norm="occupancy")
+        assert TrainConfig(model=name).run_name() == given.run_name()
+        assert TrainConfig(model=name).run_name() != TrainConfig(model=name, social_norm="sum").run_name()
+    assert model_config("gisnet", social="none").social_norm == "sum"  # no conv windows to average
+    # a model without neighbours gets the same input either way: it resolves, and is named, as before
+    assert model_config("v_lstm").enc_input == "position_target_velocity"
+    assert model_config("v_lstm") == model_config("v_lstm", enc_input="position_target_velocity", social_norm="sum")
+    assert TrainConfig(model="v_lstm").run_name() == TrainConfig(model="v_lstm",
+                                                                 enc_input="position_target_velocity").run_name()
+    assert model_config("gisnet", social="none").enc_input == "position_relative_velocity"  # x_info sees neighbours
+    for model in ("gisnet", "cs_lstm", "v_lstm"):
+        m = model_config(model, **{k: v for k, v in VARIANTS[f"{model}-paper_recipe"][1].items()
+                                   if k in ("enc_input", "social_norm", "output", "nbr_fuse_init")})
+        assert (m.enc_input, m.social_norm) == ("position", "sum")
+
+
+def test_a_workdir_of_the_target_velocity_default_resumes_with_both_old_values_given(tmp_path):
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.errors import ConfigMismatchError
+
+    was = dict(dataclasses.asdict(model_config("gisnet")), enc_input="position_target_velocity", social_norm="sum")
+    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": was}))
+    with pytest.raises(ConfigMismatchError, match="enc_input: 'position_target_velocity' there, "
+                                                  "'position_relative_velocity' now; social_norm: 'sum' there, "
+                                                  "'occupancy' now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig())
+    given = TrainConfig(enc_input="position_target_velocity", social_norm="sum")
+    assert wdmod.check_workdir_config(tmp_path, given) == "resume"
 
 
 def test_a_workdir_from_before_the_default_changed_resumes_with_the_old_value_given(tmp_path):
@@ -349,7 +382,7 @@ def test_a_workdir_from_before_the_default_changed_resumes_with_the_old_value_gi
 
     old_model = dict(dataclasses.asdict(model_config("gisnet")), enc_input="position")
     (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": old_model}))
-    with pytest.raises(ConfigMismatchError, match="enc_input: 'position' there, 'position_target_velocity' now"):
+    with pytest.raises(ConfigMismatchError, match="enc_input: 'position' there, 'position_relative_velocity' now"):
         wdmod.check_workdir_config(tmp_path, TrainConfig())
     assert wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position")) == "resume"
     with pytest.raises(ConfigMismatchError, match="--enc-input: None there, 'position_velocity' now"):

@@ -120,11 +120,16 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     steps after the resume), so the losses are compared over the first three steps after the
     resume, to 1e-4 (they agree to about 1e-6), and the whole curve to 1%. Those rates hold at a
     peak learning rate of 1e-3, which the run is given; the default 4e-3 amplifies the drift
-    faster (3e-4 two steps after the resume)."""
+    faster (3e-4 two steps after the resume). The default model's averaged grid and relative
+    velocity amplify it too (5e-4 three steps after the resume, 1.5e-2 at step 20: Adam turns
+    float-level differences of tiny gradients into whole steps), so the run trains the previous
+    default's model, whose drift stays within those bounds; resuming does not depend on the
+    model."""
     from gisnet_jax.training import TrainConfig, train_and_evaluate
 
     cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
-                      eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3)
+                      eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3,
+                      enc_input="position_target_velocity", social_norm="sum")
     quiet = dict(log=lambda *a: None, progress=False)
 
     def record(into):

@@ -78,10 +78,11 @@ class ModelConfig:
     output: str = "cv_residual"
     # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
     # (x, y and the finite-difference velocity, scaled like the positions) or
-    # "position_relative_velocity" (the same, but a neighbour's velocity relative to its target's)
-    # or "position_target_velocity" (default; not in the paper: the velocity of the target only,
-    # zeros for neighbours; docs/recipe.md, section 9)
-    enc_input: str = "position_target_velocity"
+    # "position_relative_velocity" (default; not in the paper: the same, but a neighbour's velocity
+    # relative to its target's; docs/recipe.md, section 17) or "position_target_velocity" (the
+    # velocity of the target only, zeros for neighbours; section 9). A model that sees no
+    # neighbour gets the same input from both, recorded as "position_target_velocity"
+    enc_input: str = "position_relative_velocity"
     # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
     # also be layer-normalised before the concatenation so that no branch drowns the others
     fuse_norm: str = "batch"
@@ -123,10 +124,10 @@ class ModelConfig:
     # point of the target and of its neighbours (each coordinate; the future is left as it
     # is), so that no pathway can lean on the exact last positions; not in the paper. 0: off
     hist_noise_ft: float = 0.0
-    # the social conv's windows: "sum" (CS-LSTM) or "occupancy" (a partial convolution that
-    # averages over the occupied cells, so dense scenes stay in the range of sparse ones; not
-    # in the paper; docs/recipe.md, section 17). Without the conv grid it is "sum", recorded so
-    social_norm: str = "sum"
+    # the social conv's windows: "occupancy" (default; a partial convolution that averages over
+    # the occupied cells, so dense scenes stay in the range of sparse ones; not in the paper;
+    # docs/recipe.md, section 17) or "sum" (CS-LSTM). Without the conv grid it is "sum", recorded so
+    social_norm: str = "occupancy"
 
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
@@ -162,6 +163,8 @@ class ModelConfig:
                              f"{', '.join(MANEUVER_BRANCHES)}")
         if self.nbr_fuse_init == "zero_info" and (not self.use_info or self.name == "cv"):  # nothing to silence
             object.__setattr__(self, "nbr_fuse_init", "lecun")
+        if self.enc_input == "position_relative_velocity" and not self.needs_neighbours:  # no neighbour rows
+            object.__setattr__(self, "enc_input", "position_target_velocity")
         if self.social != "conv":  # no conv windows to average
             object.__setattr__(self, "social_norm", "sum")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were

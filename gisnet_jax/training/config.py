@@ -154,7 +154,8 @@ _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": Non
             "hist_noise_ft": None, "social_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
-_MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun"}
+_MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun",
+                      "social_norm": "sum"}
 
 
 def build_model(config: TrainConfig):
@@ -219,19 +220,20 @@ ABLATION_FLAGS = (
     ("--nbr-encoder", "nbr_encoder", dict(choices=NBR_ENCODERS, help="the LSTM of the neighbours' histories: "
                                                                      "shared with the target's (paper, default) or a "
                                                                      "separate one of the same size (not in the paper)")),
-    ("--social-norm", "social_norm", dict(choices=SOCIAL_NORMS, help="the social conv's windows: sum (CS-LSTM, "
-                                                                     "default) or occupancy (averaged over the "
-                                                                     "occupied cells, so that dense scenes stay in "
-                                                                     "the range of sparse ones; not in the paper)")),
+    ("--social-norm", "social_norm", dict(choices=SOCIAL_NORMS, help="the social conv's windows: occupancy "
+                                                                     "(default: averaged over the occupied cells, "
+                                                                     "so that dense scenes stay in the range of "
+                                                                     "sparse ones; not in the paper) or sum "
+                                                                     "(CS-LSTM)")),
     ("--branch-norm", "branch_norm", dict(_ON_OFF, help="layer-normalise x_traj, x_social and x_info before "
                                                        "they are concatenated")),
     ("--output", "output", dict(choices=OUTPUT_KINDS, help="decoder output: per-step displacements, positions, "
                                                            "displacements that correct the constant-velocity "
                                                            "extrapolation, or velocity changes that correct it")),
     ("--enc-input", "enc_input", dict(choices=ENC_INPUTS, help="encoder input per history point: (x, y) as in the "
-                                                               "paper, or also the velocity (of every vehicle, "
-                                                               "for neighbours relative to their target's, or "
-                                                               "of the target only)")),
+                                                               "paper, or also the velocity (of every vehicle; "
+                                                               "for neighbours relative to their target's, the "
+                                                               "default; or of the target only)")),
     ("--head", "head", dict(choices=HEADS, help="output per step: deterministic (x, y), or a bivariate normal "
                                                 "(mu_x, mu_y, sigma_x, sigma_y, rho) trained by NLL after --mse-steps")),
     ("--nbr-dropout", "nbr_dropout", dict(type=float, help="in training, hide each neighbour from the social and "
