@@ -50,6 +50,7 @@ def test_nll_and_ellipses_against_samples():
         np.testing.assert_allclose((d2 <= 4).mean(), 1 - np.exp(-2.0), atol=0.005)
 
 
+@pytest.mark.slow
 def test_gaussian_head_shapes_and_padding(prepared):
     from test_models import _pad_batch, _vars
 
@@ -75,6 +76,7 @@ def test_gaussian_head_shapes_and_padding(prepared):
         np.testing.assert_allclose(y, x, rtol=1e-3, atol=1e-5 * scale)
 
 
+@pytest.mark.slow
 def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
     cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", mse_steps=15, batch_size=16, max_steps=30,
                       eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
@@ -117,6 +119,7 @@ def test_ablation_table_gains_nll_columns():
     assert "| gisnet-gaussian | 2.50 ± 0.50 |" in md and "80% 80% 80% 80% 80%" in md
 
 
+@pytest.mark.slow
 def test_the_step_weights_weigh_the_squared_error_and_not_the_nll(prepared):
     import optax
 

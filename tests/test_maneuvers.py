@@ -118,6 +118,7 @@ def test_labels_in_batches_are_the_protocols(prepared):
     np.testing.assert_array_equal(b.maneuver[k] // 3, prep.s_lon[idx] - 1)
 
 
+@pytest.mark.slow
 def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
     """(Resume across the switch from MSE to NLL is tests/test_gaussian.py's; the maneuver
     heads add parameters, not loop state.)"""
@@ -148,6 +149,7 @@ def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
     assert all(p.stat().st_size > 10_000 for p in written)
 
 
+@pytest.mark.slow
 def test_maneuver_weight_scales_the_classification_loss_only(prepared):
     """The maneuver heads learn from the classification loss alone, so their gradient scales
     with --maneuver-weight; the decoder learns from the trajectory loss alone, so its
@@ -188,6 +190,7 @@ def _half_mislabelled(prepared, model):
 
 
 @pytest.mark.parametrize("nll_from", [10**6, 0], ids=["mse_phase", "nll_phase"])
+@pytest.mark.slow
 def test_the_likeliest_branch_is_trained_where_it_is_not_the_labelled_one(prepared, nll_from):
     """`maneuver_branches="labelled_and_likeliest"` adds, per scene whose most likely mode is
     not its label, that mode's branch's loss: the summed loss and its gradient are those of

@@ -49,6 +49,7 @@ def test_the_readme_has_the_commands_it_promises():
 
 
 @pytest.mark.parametrize("cmd", readme_commands())
+@pytest.mark.slow
 def test_readme_command_runs(cmd, synth_dir, tmp_path):
     if " & " in cmd:  # the processes of one run, started together on a free port
         import socket

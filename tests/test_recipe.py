@@ -72,6 +72,7 @@ def test_ema_parameters_follow_their_definition(prepared):
     assert eval_variables(plain)["params"] is plain.params and jax.tree.leaves(plain.ema_params) == []
 
 
+@pytest.mark.slow
 def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
     cfg = TrainConfig(model="cs_lstm", data_dir=str(synth_dir), batch_size=16, max_steps=20, eval_every=10,
                       eval_batches=1, eval_batch_size=256, patience=100, ema=0.9, schedule="cosine",
@@ -252,6 +253,7 @@ def _mirrored_by_hand(b):
 
 
 @pytest.mark.parametrize("maneuvers", [False, True])
+@pytest.mark.slow
 def test_mirror_augmentation_predicts_each_scene_or_its_mirror_image_mirrored_back(prepared, maneuvers):
     """With `augment="mirror"` a training-mode prediction is, scene by scene, either the plain
     model's prediction or the plain model's prediction of the hand-mirrored scene, mirrored
@@ -452,6 +454,7 @@ def test_a_gaussian_run_from_before_its_rate_rose_is_not_resumed_at_the_new_rate
         wdmod.check_workdir_config(tmp_path, TrainConfig(head="gaussian", lr=1e-3))
 
 
+@pytest.mark.slow
 def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path):
     """--init-from: the new run's step 0 holds the source's best (averaged) parameters; with a
     rate of 0 they are what it saves. A sweep's runs each start from their namesake, cv from

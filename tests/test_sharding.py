@@ -67,6 +67,7 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
     _close(s2.opt_state, s1.opt_state)
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one_device(synth_dir, tmp_path):
     """Two processes on 127.0.0.1 (gloo, one CPU device each) against one device on the same
     global batches: per-step loss and gradient norm, and the parameters after 20 SGD steps."""
@@ -113,6 +114,7 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
 
 @needs_two
 @pytest.mark.parametrize("first, then", [(2, 1), (1, 2)])
+@pytest.mark.slow
 def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then):
     """Interrupted after its step-10 checkpoint on `first` devices and resumed on `then`: the
     continuation gives the uninterrupted run's losses. Adam makes any run chaotic at float level (two equal runs on different device
@@ -165,6 +167,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_path):
     """Two training processes; one is killed after the first checkpoint. The other leaves
     within 2 minutes, non-zero, with one line saying what happened; the same two commands

@@ -22,7 +22,7 @@ def tiny(synth_dir, **kw):
     return TrainConfig(**base)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # session: conftest runs the slow tests first, and some of them use it too
 def run_a(synth_dir, tmp_path_factory):
     wd = tmp_path_factory.mktemp("run_a")
     res = train_and_evaluate(tiny(synth_dir), wd, log=lambda *a: None, progress=False)
@@ -64,6 +64,7 @@ def test_results_agree_with_rmse_by_hand(run_a):
     assert "published" in table and "| GISNet | published" in table
 
 
+@pytest.mark.slow
 def test_evaluate_recomputes_from_the_best_checkpoint(run_a, synth_dir, tmp_path):
     wd, res = run_a
     before = (wd / "results.json").read_text()
@@ -106,6 +107,7 @@ def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     assert np.all(np.diff(ours[:5]) > 0), ours[:5]  # the error rises with the horizon
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_matches_uninterrupted_run(run_a, synth_dir, tmp_path):
     wd_a, res_a = run_a
     wd_b = tmp_path / "b"
@@ -171,6 +173,7 @@ def test_default_workdir_follows_the_options():
     assert name("--max-steps", "3000") == name()  # a larger budget extends the same run
 
 
+@pytest.mark.slow
 def test_a_larger_budget_extends_a_finished_run(synth_dir, tmp_path):
     wd = tmp_path / "ext"
     short = train_and_evaluate(tiny(synth_dir, max_steps=20), wd, log=lambda *a: None, progress=False)
@@ -277,6 +280,7 @@ def test_plots_of_a_run(run_a, monkeypatch):
         plot_workdir(wd)
 
 
+@pytest.mark.slow
 def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     """The sweep in two parts (as two jobs of an array would run it), merged; then the
     unsharded sweep over the same folder reuses every finished run and writes the same tables."""
@@ -366,6 +370,7 @@ def test_a_ctrl_c_that_something_swallowed_still_stops_the_run(monkeypatch):
         signal.signal(signal.SIGINT, before)
 
 
+@pytest.mark.slow
 def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     import signal
     import time
@@ -400,6 +405,7 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     assert "resuming from step" in r.stdout and (wd / "results.json").exists()
 
 
+@pytest.mark.slow
 def test_bench_writes_its_figures_when_the_reference_cannot_run(tmp_path):
     out = tmp_path / "bench.json"
     r = subprocess.run([sys.executable, "-m", "experiments.bench", "--json", str(out), "--steps", "2",
