@@ -73,9 +73,3 @@ def predicted_distribution(workdir, synth_dir, cache_dir, n_scenes=4):
     dist = pred.predict(bt.hist[:n_scenes], bt.nbr_hist[:n], bt.nbr_cell[:n], bt.nbr_scene[:n],
                         return_distribution=True, check=False)
     return pred, bt, n, dist
-
-
-def pytest_collection_modifyitems(items):
-    """The tests marked slow (the end-to-end runs, 20-90 s each here) run first, so that under
-    `pytest -n 2` no worker is left with a long one at the end while the other is idle."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
