@@ -22,7 +22,7 @@ def tiny(synth_dir, **kw):
     return TrainConfig(**base)
 
 
-@pytest.fixture(scope="session")  # slow and quick tests share it, wherever `-m` or xdist put them
+@pytest.fixture(scope="module")
 def run_a(synth_dir, tmp_path_factory):
     wd = tmp_path_factory.mktemp("run_a")
     res = train_and_evaluate(tiny(synth_dir), wd, log=lambda *a: None, progress=False)
