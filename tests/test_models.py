@@ -30,9 +30,9 @@ def _random_graph_batch(rng, b, max_k, feat=5):
     return ks, xt, xn, scene, mask
 
 
-def _dense_gcn(x, a_hat, weights):
+def _dense_gcn(x, a_hat, weights, norm="symmetric"):
     d = a_hat.sum(1)
-    norm = a_hat / np.sqrt(np.outer(d, d))
+    norm = a_hat / np.sqrt(np.outer(d, d)) if norm == "symmetric" else a_hat / d[:, None]
     h = x
     for i, w in enumerate(weights):
         h = norm @ h @ w
@@ -41,13 +41,15 @@ def _dense_gcn(x, a_hat, weights):
     return h
 
 
-@pytest.mark.parametrize("graph", ["star", "full"])
+@pytest.mark.parametrize("graph,norm", [("star", "symmetric"), ("star", "mean"), ("full", "symmetric")])
 @pytest.mark.parametrize("layers", [1, 2, 3])
-def test_gcn_equals_dense_formula(graph, layers):
+def test_gcn_equals_dense_formula(graph, norm, layers):
+    """The paper's eq. 6 (D^-1/2 (A+I) D^-1/2 H W), or with --gcn-norm mean D^-1 (A+I) H W,
+    scene by scene against dense matrices."""
     rng = np.random.default_rng(layers)
     b = 6
     ks, xt, xn, scene, mask = _random_graph_batch(rng, b, 9)
-    gcn = GCN(layers=layers, width=7, graph=graph)
+    gcn = GCN(layers=layers, width=7, graph=graph, norm=norm)
     v = gcn.init(jax.random.PRNGKey(0), xt, xn, np.ones(b, bool), scene, mask)
     out = np.asarray(gcn.apply(v, xt, xn, np.ones(b, bool), scene, mask))
     ws = [np.asarray(v["params"][f"w{i}"]["kernel"]) for i in range(layers)]
@@ -60,7 +62,35 @@ def test_gcn_equals_dense_formula(graph, layers):
             a_hat = a + np.eye(n)
         else:
             a_hat = np.ones((n, n))
-        np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws)[0], rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws, norm)[0], rtol=2e-5, atol=2e-5)
+
+
+def test_mean_gcn_norm_gives_a_crowd_of_like_vehicles_the_output_of_one():
+    """With --gcn-norm mean a scene whose vehicles all carry one encoding gets the same x_info
+    however many they are; with the paper's symmetric form the output grows with their number."""
+    feat, b = 5, 3
+    x = np.random.default_rng(0).normal(size=(1, feat)).astype(np.float32)
+    xt = np.repeat(x, b, 0)
+    ks = np.array([1, 4, 16])
+    scene = np.repeat(np.arange(b), ks).astype(np.int32)
+    xn = np.repeat(x, len(scene), 0)
+    mask = np.ones(len(scene), bool)
+    outs = {}
+    for norm in ("mean", "symmetric"):
+        gcn = GCN(layers=2, width=7, norm=norm)
+        v = gcn.init(jax.random.PRNGKey(0), xt, xn, np.ones(b, bool), scene, mask)
+        outs[norm] = np.asarray(gcn.apply(v, xt, xn, np.ones(b, bool), scene, mask))
+    np.testing.assert_allclose(outs["mean"][1:], np.repeat(outs["mean"][:1], b - 1, 0), rtol=1e-5, atol=1e-6)
+    norms = np.linalg.norm(outs["symmetric"], axis=1)
+    assert norms[0] < norms[1] < norms[2]
+
+
+def test_gcn_norm_is_recorded_only_where_a_star_graph_propagates():
+    assert model_config("gisnet", gcn_norm="mean").gcn_norm == "mean"
+    assert model_config("gisnet", gcn_norm="mean", graph="full").gcn_norm == "symmetric"  # a mean already
+    assert model_config("cs_lstm", gcn_norm="mean").gcn_norm == "symmetric"  # no GCN
+    with pytest.raises(ValueError, match="GCN normalisation"):
+        model_config("gisnet", gcn_norm="row")
 
 
 def _pad_batch(b: Batch, extra_nbrs: int, extra_scenes: int) -> Batch:

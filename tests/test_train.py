@@ -261,7 +261,7 @@ def test_help_documents_every_flag():
                  "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
                  "--decoder", "--schedule", "--warmup-steps", "--weight-decay", "--ema", "--output", "--fuse-norm",
                  "--branch-norm", "--enc-input", "--eval-batches", "--neighbours", "--nbr-dropout", "--gcn-cell-embed",
-                 "--augment", "--social-norm",
+                 "--augment", "--social-norm", "--gcn-norm",
                  "--head", "--maneuvers", "--mse-steps"):
         assert flag in r.stdout, flag
 

@@ -20,7 +20,7 @@ import flax.linen as nn
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
-from gisnet_jax.models.graph import GCN
+from gisnet_jax.models.graph import GCN, GCN_NORMS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
                                      social_grid)
@@ -58,6 +58,11 @@ class ModelConfig:
     gcn_width: int = 64
     graph: str = "star"  # "star" (paper) or "full"
     gcn_cell_embed: bool = False  # the GCN's nodes also carry an embedding of their grid cell (not in the paper)
+    # the star graph's propagation: "symmetric" (the paper's D^-1/2 (A+I) D^-1/2) or "mean"
+    # (D^-1 (A+I), not in the paper: each node averages itself and its neighbours, so x_info
+    # does not grow with the number of vehicles around; docs/recipe.md, section 18). Without
+    # the star graph's GCN it is "symmetric", recorded so
+    gcn_norm: str = "symmetric"
     decoder: str = "repeat"  # "repeat" or "autoregressive"
     emb_dim: int = 32
     enc_dim: int = 64
@@ -154,6 +159,8 @@ class ModelConfig:
             raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
         if self.social_norm not in SOCIAL_NORMS:
             raise ValueError(f"unknown social normalisation {self.social_norm!r}; valid: {', '.join(SOCIAL_NORMS)}")
+        if self.gcn_norm not in GCN_NORMS:
+            raise ValueError(f"unknown GCN normalisation {self.gcn_norm!r}; valid: {', '.join(GCN_NORMS)}")
         if not self.hist_noise_ft >= 0.0:
             raise ValueError(f"history noise {self.hist_noise_ft} ft must be >= 0")
         if not 0.0 <= self.nbr_dropout < 1.0:
@@ -167,6 +174,8 @@ class ModelConfig:
             object.__setattr__(self, "enc_input", "position_target_velocity")
         if self.social != "conv":  # no conv windows to average
             object.__setattr__(self, "social_norm", "sum")
+        if not self.use_info or self.graph != "star":  # no star-graph propagation to normalise
+            object.__setattr__(self, "gcn_norm", "symmetric")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
             object.__setattr__(self, "maneuver_branches", "labelled")
         if self.maneuvers and self.head != "gaussian":
@@ -248,7 +257,7 @@ class TrajectoryModel(nn.Module):
             feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
                                                           batch.nbr_mask))
         if cfg.use_info:
-            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, name="gcn")(
+            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, name="gcn")(
                 target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask, batch.nbr_cell))
         if cfg.branch_norm:
             feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]

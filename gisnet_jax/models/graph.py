@@ -8,7 +8,9 @@ Aggregation is a segment sum, so each layer is
     H' = D^-1/2 (A + I) D^-1/2 H W            (the paper's eq. 6, one layer)
 
 with D the degree of A + I. Padding edges carry weight 0, so padding changes no real
-output. `star_graph` builds the paper's target-neighbour star; `fully_connected_layer`
+output. `norm="mean"` (not in the paper) uses D^-1 (A + I) instead: each node averages itself
+and its neighbours, so a target's output stays in one range however many vehicles surround it
+(with the symmetric form the neighbours' share grows as sqrt(n) with n neighbours). `star_graph` builds the paper's target-neighbour star; `fully_connected_layer`
 gives the ablation with every vehicle of a scene joined to every other, in closed form
 (A + I is all ones, so the layer is a per-scene mean of HW).
 """
@@ -27,7 +29,9 @@ from gisnet_jax.models.social import GRID_COLS, GRID_ROWS
 Array = jax.Array
 N_CELLS = GRID_ROWS * GRID_COLS
 
-__all__ = ["StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
+GCN_NORMS = ("symmetric", "mean")
+
+__all__ = ["GCN_NORMS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
 
 
 class StarGraph(NamedTuple):
@@ -58,14 +62,20 @@ def star_graph(sample_mask: Array, nbr_scene: Array, nbr_mask: Array) -> StarGra
     return StarGraph(g, weight)
 
 
-def gcn_propagate(g: StarGraph, hw: Array) -> Array:
-    """D^-1/2 (A+I) D^-1/2 applied to node features hw [V, F] by segment sums over edges."""
+def gcn_propagate(g: StarGraph, hw: Array, norm: str = "symmetric") -> Array:
+    """D^-1/2 (A+I) D^-1/2 ("symmetric", the paper's) or D^-1 (A+I) ("mean") applied to node
+    features hw [V, F] by segment sums over edges."""
     s, r, w = g.graph.senders, g.graph.receivers, g.edge_weight
     v = hw.shape[0]
     deg = jax.ops.segment_sum(w, r, num_segments=v)
-    inv = jnp.where(deg > 0, jax.lax.rsqrt(jnp.maximum(deg, 1e-12)), 0.0)
-    msg = hw[s] * (w * inv[s] * inv[r])[:, None]
-    return jax.ops.segment_sum(msg, r, num_segments=v)
+    if norm == "symmetric":
+        inv = jnp.where(deg > 0, jax.lax.rsqrt(jnp.maximum(deg, 1e-12)), 0.0)
+        coef = w * inv[s] * inv[r]
+    elif norm == "mean":
+        coef = w * jnp.where(deg > 0, 1.0 / jnp.maximum(deg, 1e-12), 0.0)[r]
+    else:
+        raise ValueError(f"unknown GCN normalisation {norm!r}; valid: {', '.join(GCN_NORMS)}")
+    return jax.ops.segment_sum(hw[s] * coef[:, None], r, num_segments=v)
 
 
 def fully_connected_propagate(hw: Array, node_scene: Array, node_mask: Array, n_scenes: int) -> Array:
@@ -82,6 +92,8 @@ class GCN(nn.Module):
 
     Nodes: targets [B, F] then neighbours [N, F]. Returns the target nodes' outputs, x_info.
     graph: "star" (the paper's) or "full" (fully connected scene graph).
+    norm: the star graph's propagation, "symmetric" (the paper's) or "mean" (see the module
+    docstring); the fully connected graph's is a mean either way.
     """
 
     layers: int = 2
@@ -90,6 +102,7 @@ class GCN(nn.Module):
     # add a learned embedding of each node's grid cell (the target: one of its own) to its
     # features, so that the propagation can tell the leader from a follower (not in the paper)
     cell_embed: bool = False
+    norm: str = "symmetric"
 
     @nn.compact
     def __call__(self, target_enc: Array, nbr_enc: Array, sample_mask: Array, nbr_scene: Array,
@@ -102,7 +115,7 @@ class GCN(nn.Module):
         h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
         if self.graph == "star":
             g = star_graph(sample_mask, nbr_scene, nbr_mask)
-            prop = lambda hw: gcn_propagate(g, hw)
+            prop = lambda hw: gcn_propagate(g, hw, self.norm)
         elif self.graph == "full":
             node_scene = jnp.concatenate([jnp.arange(b), jnp.where(nbr_mask, nbr_scene, b), jnp.array([b])])
             node_mask = jnp.concatenate([sample_mask, nbr_mask, jnp.array([False])])

@@ -16,6 +16,7 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
 from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_ENCODERS,
                                      NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
+from gisnet_jax.models.graph import GCN_NORMS
 from gisnet_jax.models.social import SOCIAL_NORMS
 
 __all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
@@ -55,6 +56,7 @@ class TrainConfig:
     nbr_encoder: str | None = None
     hist_noise_ft: float | None = None
     social_norm: str | None = None
+    gcn_norm: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -151,7 +153,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "social_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun",
@@ -206,6 +208,10 @@ ABLATION_FLAGS = (
     ("--gcn-width", "gcn_width", dict(type=int, help="width of the GCN layers (paper: 64)")),
     ("--gcn-cell-embed", "gcn_cell_embed", dict(_ON_OFF, help="the GCN's nodes also carry a learned embedding of "
                                                              "their grid cell (not in the paper)")),
+    ("--gcn-norm", "gcn_norm", dict(choices=GCN_NORMS, help="the star graph's propagation: symmetric (the "
+                                                           "paper's D^-1/2 (A+I) D^-1/2) or mean (D^-1 (A+I): "
+                                                           "x_info does not grow with the number of "
+                                                           "neighbours; not in the paper)")),
     ("--graph", "graph", dict(choices=["star", "full"], help="scene graph: star (paper) or fully connected")),
     ("--decoder", "decoder", dict(choices=["repeat", "autoregressive"], help="decoder input")),
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
