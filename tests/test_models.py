@@ -32,10 +32,10 @@ def _random_graph_batch(rng, b, max_k, feat=5):
 
 def _dense_gcn(x, a_hat, weights, norm="symmetric"):
     d = a_hat.sum(1)
-    norm = a_hat / np.sqrt(np.outer(d, d)) if norm == "symmetric" else a_hat / d[:, None]
+    op = a_hat / np.sqrt(np.outer(d, d)) if norm == "symmetric" else a_hat / d[:, None]
     h = x
     for i, w in enumerate(weights):
-        h = norm @ h @ w
+        h = op @ h @ w
         if i < len(weights) - 1:
             h = np.maximum(h, 0.0)
     return h
