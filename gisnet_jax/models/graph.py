@@ -11,8 +11,9 @@ with D the degree of A + I. Padding edges carry weight 0, so padding changes no 
 output. `norm="mean"` (not in the paper) uses D^-1 (A + I) instead: each node averages itself
 and its neighbours, so a target's output stays in one range however many vehicles surround it
 (with the symmetric form the neighbours' share grows as sqrt(n) with n neighbours).
-`star_graph` builds the paper's target-neighbour star; `fully_connected_layer` gives the ablation with every vehicle of a scene joined to every other, in closed form
-(A + I is all ones, so the layer is a per-scene mean of HW).
+`star_graph` builds the paper's target-neighbour star; `fully_connected_propagate` gives the
+ablation with every vehicle of a scene joined to every other, in closed form (A + I is all
+ones, so the layer is a per-scene mean of HW).
 """
 
 from __future__ import annotations
