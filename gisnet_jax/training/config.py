@@ -19,9 +19,13 @@ from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, M
 from gisnet_jax.models.graph import GCN_NORMS
 from gisnet_jax.models.social import SOCIAL_NORMS
 
-__all__ = ["TrainConfig", "SCHEDULES", "build_model", "train_config_from_dict", "add_flags", "config_from_args"]
+__all__ = ["TrainConfig", "SCHEDULES", "VAL_AVERAGES", "build_model", "train_config_from_dict", "add_flags",
+           "config_from_args"]
 
 SCHEDULES = ("constant", "cosine")
+# how the validation RMSE at 1-5 s is averaged into the one number that picks the best
+# checkpoint and counts towards early stopping (docs/recipe.md, section 21)
+VAL_AVERAGES = ("geometric", "arithmetic")
 # the default peak learning rate, for every head (docs/recipe.md, sections 13 and 14). Runs of a
 # Gaussian head saved without a rate of their own before its default rose ran at
 # LEGACY_GAUSSIAN_LR; workdir.check_workdir_config knows it, so they are not resumed at another.
@@ -85,6 +89,11 @@ class TrainConfig:
     eval_batches: int = 20  # validation batches (of eval_batch_size) per evaluation during training
     eval_batch_size: int = 512
     patience: int = 6  # evaluations without improvement before early stopping
+    # "geometric" (default): the best checkpoint has the lowest geometric mean of the validation
+    # RMSE at 1-5 s, so that a 1% change counts alike at every horizon, as the step weights of
+    # the loss have it; "arithmetic": the plain mean, which the 5 s error dominates (the 1 s
+    # error is a tenth of it). A Gaussian head's NLL phase is judged by its mean NLL either way
+    val_average: str = "geometric"
     bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
     keep_checkpoints: int = 3
     # a global batch is this many sub-batches, each with its own neighbour budget; a run on D
@@ -111,6 +120,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
             raise GisnetError(f"unknown schedule {self.schedule!r}; valid: {', '.join(SCHEDULES)}")
+        if self.val_average not in VAL_AVERAGES:
+            raise GisnetError(f"unknown --val-average {self.val_average!r}; valid: {', '.join(VAL_AVERAGES)}")
         if self.nll_beta < 0:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
         if self.init_from is not None and self.model == "cv":
@@ -153,7 +164,8 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0}
+            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
+            "val_average": "arithmetic"}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun",
@@ -171,7 +183,7 @@ def build_model(config: TrainConfig):
 # Options added after the first workdirs were written, with the value that a run without
 # them had (so that an old workdir still resumes and rescores as it was trained).
 LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
-                       "ema": 0.0, "step_weight_power": 0.0}
+                       "ema": 0.0, "step_weight_power": 0.0, "val_average": "arithmetic"}
 
 
 def train_config_from_dict(d: dict) -> TrainConfig:
@@ -287,6 +299,10 @@ TRAIN_FLAGS = (
     ("--eval-every", "eval_every", dict(type=int, help="steps between validation and checkpoints")),
     ("--patience", "patience", dict(type=int, help="early stopping after this many evaluations without "
                                                   "improvement")),
+    ("--val-average", "val_average", dict(choices=VAL_AVERAGES, help="how the validation RMSE at 1-5 s is averaged "
+                                                                     "to pick the best checkpoint: geometric (default; "
+                                                                     "every horizon alike in relative terms) or "
+                                                                     "arithmetic (dominated by 5 s)")),
     ("--mse-steps", "mse_steps", dict(type=int, help="with --head gaussian: MSE steps before the NLL (default: "
                                                     "half of training)")),
     ("--step-weight-power", "step_weight_power", dict(type=float, help="weigh future step k's loss by (k + 1)^-P, "

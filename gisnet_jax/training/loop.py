@@ -209,7 +209,8 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     if "best_by" not in meta:  # a checkpoint from before the choice: validation RMSE, as it was trained
         meta["best_by"] = "rmse"
     elif meta["best_by"] is None:
-        meta["best_by"] = "nll" if nll_from is not None and nll_from < run.total else "rmse"
+        meta["best_by"] = ("nll" if nll_from is not None and nll_from < run.total
+                           else "rmse_geomean" if cfg.val_average == "geometric" else "rmse")
     weights = step_weights(cfg.step_weight_power)
     if run.mesh is None:
         train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight,
@@ -240,7 +241,8 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
                 improved, stop = _judge(meta, _criterion(meta, val), step, cfg.patience,
                                         _may_be_best(meta, step, run.total))
                 rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]],
-                           val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4))
+                           val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4),
+                           val_geomean_rmse_m=round(geometric_mean(val["rmse_m"]), 4))
                 if "nll" in val:
                     rec["val_nll_m"] = [round(float(x), 4) for x in val["nll"]]
                 if "maneuver_accuracy" in val:
@@ -332,10 +334,20 @@ def _may_be_best(meta: dict, step: int, total: int) -> bool:
 
 
 def _criterion(meta: dict, val: dict):
-    """What picks the best checkpoint: the validation NLL per horizon for a Gaussian head that
-    reaches its NLL phase (what that phase trains; the lowest RMSE there came at the phase's
-    first evaluation, before sigma and rho had learned), the validation RMSE otherwise."""
-    return val["nll"] if meta.get("best_by") == "nll" else val["rmse_m"]
+    """What picks the best checkpoint (its mean, lower is better): the validation NLL per
+    horizon for a Gaussian head that reaches its NLL phase (what that phase trains; the lowest
+    RMSE there came at the phase's first evaluation, before sigma and rho had learned), else
+    the geometric mean of the validation RMSE at 1-5 s (`--val-average geometric`, the default),
+    or the RMSE per horizon (`arithmetic`, and checkpoints saved before the choice existed)."""
+    by = meta.get("best_by")
+    if by == "nll":
+        return val["nll"]
+    return [geometric_mean(val["rmse_m"])] if by == "rmse_geomean" else val["rmse_m"]
+
+
+def geometric_mean(x) -> float:
+    """exp(mean(log x)) of positive numbers: a 1% change of any one moves it alike."""
+    return float(np.exp(np.mean(np.log(np.asarray(x, np.float64)))))
 
 
 def _judge(meta: dict, val, step: int, patience: int, candidate: bool = True) -> tuple[bool, bool]:
