@@ -19,8 +19,7 @@ __all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
 # parameters evaluated, positions as summed displacements (no constant-velocity residual),
 # every future step alike in the loss, positions alone into the encoder.
 PAPER_RECIPE = {"lr": 1e-3, "schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement",
-                "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum",
-                "val_average": "arithmetic"}
+                "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum"}
 
 # name -> (model, switches: ablation switches and training options)
 VARIANTS = {

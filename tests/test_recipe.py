@@ -504,30 +504,30 @@ def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path
         initial_variables(str(tmp_path / "b" / "cv-seed0"), mcfg, source, example)
 
 
-def test_the_best_checkpoint_is_picked_by_the_geometric_mean_of_the_validation_rmse():
-    """By default a 1% gain at 1 s counts as much as a 1% gain at 5 s: the real slice's gisnet
-    seed 1 (docs/recipe.md, section 21) had the lower plain mean at step 1,050 and the lower
-    geometric mean at step 1,500, better at 1-3 s. Old workdirs keep the plain mean."""
-    from gisnet_jax.ablation import VARIANTS
+def test_val_average_geometric_picks_the_best_checkpoint_by_the_geometric_mean():
+    """With --val-average geometric a 1% gain at 1 s counts as much as a 1% gain at 5 s: the
+    real slice's gisnet seed 1 (docs/recipe.md, section 21) had the lower plain mean at step
+    1,050, the default's pick, and the lower geometric mean at step 1,500, better at 1-3 s."""
     from gisnet_jax.training import train_config_from_dict
     from gisnet_jax.training.loop import _criterion, _judge, geometric_mean
 
     evals = {1050: [0.6627, 1.7001, 3.0917, 4.8304, 6.8808], 1500: [0.6614, 1.6964, 3.0906, 4.8339, 6.8844]}
     assert geometric_mean([1.0, 4.0]) == pytest.approx(2.0) and geometric_mean([2.0] * 5) == pytest.approx(2.0)
-    picked = {}
+    picked, best = {}, {}
     for by in ("rmse_geomean", "rmse"):
         meta = {"best_val": None, "best_step": None, "bad_evals": 0, "stopped": False, "best_by": by}
         for step, rmse in evals.items():
             _judge(meta, _criterion(meta, {"rmse_m": rmse}), step, 6)
-        picked[by] = meta["best_step"]
+        picked[by], best[by] = meta["best_step"], meta["best_val"]
     assert picked == {"rmse_geomean": 1500, "rmse": 1050}
-    assert meta["best_val"] == pytest.approx(np.mean(evals[1050]))
-    assert TrainConfig().val_average == "geometric"
-    assert TrainConfig().run_name() != TrainConfig(val_average="arithmetic").run_name()
+    assert best == {"rmse_geomean": pytest.approx(geometric_mean(evals[1500])),
+                    "rmse": pytest.approx(np.mean(evals[1050]))}
+    # the default, and old workdirs saved before the option, keep the plain mean and their names
+    assert TrainConfig().val_average == "arithmetic"
     old = {k: v for k, v in TrainConfig().to_dict().items() if k != "val_average"}
-    assert train_config_from_dict(old).val_average == "arithmetic"
-    assert train_config_from_dict(old).run_name() == TrainConfig(val_average="arithmetic").run_name()
-    assert VARIANTS["gisnet-paper_recipe"][1]["val_average"] == "arithmetic"
+    assert train_config_from_dict(old) == TrainConfig()
+    assert TrainConfig().run_name() == TrainConfig(val_average="arithmetic").run_name()
+    assert TrainConfig().run_name() != TrainConfig(val_average="geometric").run_name()
     from gisnet_jax.data.errors import GisnetError
 
     with pytest.raises(GisnetError, match="valid: geometric, arithmetic"):

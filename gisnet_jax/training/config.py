@@ -89,11 +89,12 @@ class TrainConfig:
     eval_batches: int = 20  # validation batches (of eval_batch_size) per evaluation during training
     eval_batch_size: int = 512
     patience: int = 6  # evaluations without improvement before early stopping
-    # "geometric" (default): the best checkpoint has the lowest geometric mean of the validation
-    # RMSE at 1-5 s, so that a 1% change counts alike at every horizon, as the step weights of
-    # the loss have it; "arithmetic": the plain mean, which the 5 s error dominates (the 1 s
-    # error is a tenth of it). A Gaussian head's NLL phase is judged by its mean NLL either way
-    val_average: str = "geometric"
+    # "arithmetic" (default): the best checkpoint has the lowest mean of the validation RMSE at
+    # 1-5 s, which the 5 s error dominates (the 1 s error is a tenth of it); "geometric" (not
+    # the default: docs/recipe.md, section 21): the lowest geometric mean, so that a 1% change
+    # counts alike at every horizon, as the step weights of the loss have it. A Gaussian head's
+    # NLL phase is judged by its mean NLL either way
+    val_average: str = "arithmetic"
     bn_batches: int = 8  # training batches (of eval_batch_size) for the batch-norm statistics at each evaluation
     keep_checkpoints: int = 3
     # a global batch is this many sub-batches, each with its own neighbour budget; a run on D
@@ -183,7 +184,7 @@ def build_model(config: TrainConfig):
 # Options added after the first workdirs were written, with the value that a run without
 # them had (so that an old workdir still resumes and rescores as it was trained).
 LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
-                       "ema": 0.0, "step_weight_power": 0.0, "val_average": "arithmetic"}
+                       "ema": 0.0, "step_weight_power": 0.0}
 
 
 def train_config_from_dict(d: dict) -> TrainConfig:
@@ -300,9 +301,9 @@ TRAIN_FLAGS = (
     ("--patience", "patience", dict(type=int, help="early stopping after this many evaluations without "
                                                   "improvement")),
     ("--val-average", "val_average", dict(choices=VAL_AVERAGES, help="how the validation RMSE at 1-5 s is averaged "
-                                                                     "to pick the best checkpoint: geometric (default; "
-                                                                     "every horizon alike in relative terms) or "
-                                                                     "arithmetic (dominated by 5 s)")),
+                                                                     "to pick the best checkpoint: arithmetic "
+                                                                     "(default; dominated by 5 s) or geometric (every "
+                                                                     "horizon alike in relative terms)")),
     ("--mse-steps", "mse_steps", dict(type=int, help="with --head gaussian: MSE steps before the NLL (default: "
                                                     "half of training)")),
     ("--step-weight-power", "step_weight_power", dict(type=float, help="weigh future step k's loss by (k + 1)^-P, "

@@ -337,8 +337,8 @@ def _criterion(meta: dict, val: dict):
     """What picks the best checkpoint (its mean, lower is better): the validation NLL per
     horizon for a Gaussian head that reaches its NLL phase (what that phase trains; the lowest
     RMSE there came at the phase's first evaluation, before sigma and rho had learned), else
-    the geometric mean of the validation RMSE at 1-5 s (`--val-average geometric`, the default),
-    or the RMSE per horizon (`arithmetic`, and checkpoints saved before the choice existed)."""
+    the RMSE per horizon (`--val-average arithmetic`, the default, and checkpoints saved before
+    the choice existed), or their geometric mean (`--val-average geometric`)."""
     by = meta.get("best_by")
     if by == "nll":
         return val["nll"]
