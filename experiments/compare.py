@@ -14,7 +14,7 @@ import json
 import sys
 
 from gisnet_jax.cli import run_cli
-from gisnet_jax.compare import compare_sweeps, compare_table_md
+from gisnet_jax.compare import compare_sweeps, compare_table_md, plot_comparison
 from gisnet_jax.io import write_json
 
 
@@ -26,6 +26,8 @@ def main(argv=None):
     p.add_argument("--seeds", nargs="+", type=int, help="seeds to pair (default: every seed with both runs)")
     p.add_argument("--draws", type=int, default=2000, help="bootstrap redraws of the test vehicles (default 2000)")
     p.add_argument("--json", help="write the figures to this file")
+    p.add_argument("--plot", metavar="PNG", help="draw the differences, their intervals and each seed's (needs "
+                                               "matplotlib: pip install -e '.[plot]')")
     a = p.parse_args(argv)
     if a.draws < 100:
         p.error("--draws must be at least 100")
@@ -34,6 +36,8 @@ def main(argv=None):
     if a.json:
         write_json(a.json, res)
         print(f"wrote {a.json}")
+    if a.plot:
+        print(f"wrote {plot_comparison(res, a.plot)}")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ import numpy as np
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.evaluate import FT_TO_M, HORIZON_STEPS
 
-__all__ = ["vehicle_sums", "paired_bootstrap", "compare_sweeps", "compare_table_md"]
+__all__ = ["vehicle_sums", "paired_bootstrap", "compare_sweeps", "compare_table_md", "plot_comparison"]
 
 
 def vehicle_sums(prep, predictions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,3 +123,30 @@ def compare_table_md(res: dict) -> str:
         lines.append(f"| {j + 1} s | {res['rmse_m_a'][j]:.4f} | {res['rmse_m_b'][j]:.4f} | {res['diff_pct'][j]:+.2f}% "
                      f"| [{lo[j]:+.2f}%, {hi[j]:+.2f}%] | {resolved} | {seeds} |")
     return "\n".join(lines) + "\n"
+
+
+def plot_comparison(res: dict, out: str | Path) -> Path:
+    """A PNG of the comparison: per horizon the difference (dot), its 95% interval over test
+    vehicles (bar) and each seed's difference (crosses); below zero the first model is better."""
+    from gisnet_jax.plots import _plt
+
+    plt = _plt()
+    h = np.arange(1, len(res["diff_pct"]) + 1)
+    lo, hi = (np.asarray(x) for x in res["ci95_pct"])
+    d = np.asarray(res["diff_pct"])
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.errorbar(h, d, yerr=[d - lo, hi - d], fmt="o", color="tab:blue", capsize=4,
+                label="seed mean, 95% interval over test vehicles")
+    for k, seed_diff in enumerate(res["per_seed_diff_pct"]):
+        ax.plot(h + 0.12, seed_diff, "x", color="tab:orange", label="each seed" if k == 0 else None)
+    ax.set_xticks(h, [f"{x} s" for x in h])
+    ax.set_ylabel("RMSE difference (%)")
+    ax.set_title(f"{res['a']} vs {res['b']}\n({res['vehicles']} test vehicles; < 0: the first is better)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

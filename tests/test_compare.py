@@ -73,10 +73,11 @@ def test_compare_reads_two_sweeps_and_refuses_other_test_samples(synth_dir, tmp_
     np.testing.assert_allclose(res["rmse_m_b"], own, atol=2e-4)
 
     assert run_cli(main, ["--workdir", str(tmp_path / "b"), "--models", "cv", "cv", "--against", str(tmp_path / "a"),
-                          "--draws", "200", "--json", str(tmp_path / "c.json")]) == 0
+                          "--draws", "200", "--json", str(tmp_path / "c.json"), "--plot", str(tmp_path / "c.png")]) == 0
     out = capsys.readouterr().out
     assert "| 1 s |" in out and "+10.00%" in out and "| b better |" in out
     assert json.loads((tmp_path / "c.json").read_text())["vehicles"] == res["vehicles"]
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     with np.load(tmp_path / "b" / "cv-seed1" / "predictions_test.npz") as z:
         p = {k: z[k] for k in z.files}
