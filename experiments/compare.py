@@ -10,7 +10,6 @@ vehicles could reverse the order; the spread between seeds is the per-seed colum
 """
 
 import argparse
-import json
 import sys
 
 from gisnet_jax.cli import run_cli

@@ -25,23 +25,28 @@ import numpy as np
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.evaluate import FT_TO_M, HORIZON_STEPS
 
-__all__ = ["vehicle_sums", "paired_bootstrap", "compare_sweeps", "compare_table_md", "plot_comparison"]
+__all__ = ["vehicle_of_samples", "vehicle_sums", "paired_bootstrap", "compare_sweeps", "compare_table_md", "plot_comparison"]
 
 
-def vehicle_sums(prep, predictions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(vehicle keys [V], summed squared errors in m^2 [V, 5], valid-sample counts [V, 5]) at
-    the 1-5 s horizons of one run's test predictions (a predictions_test.npz mapping); a
-    vehicle is a (recording, vehicle id) pair of `prep`."""
-    rows = np.asarray(prep.s_row)[np.asarray(predictions["sample_index"])]
+def vehicle_of_samples(prep, sample_index: np.ndarray) -> tuple[np.ndarray, int]:
+    """(the vehicle number [S] of each sample, the number of vehicles V): a vehicle is a
+    (recording, vehicle id) pair of `prep`, numbered in key order."""
+    rows = np.asarray(prep.s_row)[np.asarray(sample_index)]
     keys = np.asarray(prep.row_ds).astype(np.int64)[rows] * (1 << 32) + np.asarray(prep.row_vid).astype(np.int64)[rows]
+    vehicles, inv = np.unique(keys, return_inverse=True)
+    return inv, len(vehicles)
+
+
+def vehicle_sums(vehicle: np.ndarray, n_vehicles: int, predictions) -> tuple[np.ndarray, np.ndarray]:
+    """(summed squared errors in m^2 [V, 5], valid-sample counts [V, 5]) per vehicle at the
+    1-5 s horizons of one run's test predictions (a predictions_test.npz mapping), with
+    `vehicle` and `n_vehicles` from `vehicle_of_samples` of its sample_index."""
     h = list(HORIZON_STEPS)
     mask = np.asarray(predictions["mask"])[:, h].astype(np.float64)
     err = (np.asarray(predictions["pred"], np.float64)[..., :2] - np.asarray(predictions["fut"], np.float64))
     sq = (err ** 2).sum(-1)[:, h] * mask * FT_TO_M ** 2
-    vehicles, inv = np.unique(keys, return_inverse=True)
-    sums = np.stack([np.bincount(inv, sq[:, j], len(vehicles)) for j in range(len(h))], 1)
-    counts = np.stack([np.bincount(inv, mask[:, j], len(vehicles)) for j in range(len(h))], 1)
-    return vehicles, sums, counts
+    per_vehicle = lambda x: np.stack([np.bincount(vehicle, x[:, j], n_vehicles) for j in range(len(h))], 1)
+    return per_vehicle(sq), per_vehicle(mask)
 
 
 def paired_bootstrap(sse_a: np.ndarray, sse_b: np.ndarray, counts: np.ndarray, draws: int = 2000,
@@ -70,7 +75,7 @@ def paired_bootstrap(sse_a: np.ndarray, sse_b: np.ndarray, counts: np.ndarray, d
 
 
 def compare_sweeps(sweep_a: str | Path, model_a: str, sweep_b: str | Path, model_b: str, seeds=None,
-                   draws: int = 2000, log=print) -> dict:
+                   draws: int = 2000) -> dict:
     """`model_a`'s runs in `sweep_a` against `model_b`'s in `sweep_b` (variant names of
     `experiments.ablation`), paired by seed: every seed with a finished run of both, or `seeds`."""
     from gisnet_jax.training.data import load_data
@@ -95,14 +100,14 @@ def compare_sweeps(sweep_a: str | Path, model_a: str, sweep_b: str | Path, model
         for side, run in zip("ab", pair):
             with np.load(run / "predictions_test.npz") as z:
                 pred = {k: z[k] for k in ("pred", "fut", "mask", "sample_index")}
-            if ref_index is None:
+            if ref_index is None:  # every run holds the same samples, so one grouping serves all
                 ref_index = pred["sample_index"]
+                vehicle, n_vehicles = vehicle_of_samples(prep, ref_index)
             elif not np.array_equal(pred["sample_index"], ref_index):
                 raise GisnetError(f"{run}: its test samples are not those of {runs[0][0]}; the two must be scored "
                                   f"on the same data and split ({data_desc})")
-            vehicles, s, c = vehicle_sums(prep, pred)
-            sums[side].append(s)
-            counts = c
+            sse, counts = vehicle_sums(vehicle, n_vehicles, pred)
+            sums[side].append(sse)
     res = paired_bootstrap(np.array(sums["a"]), np.array(sums["b"]), counts, draws=draws)
     rmse = lambda side: np.sqrt(np.array(sums[side]).sum(1) / counts.sum(0)).mean(0).round(4).tolist()
     res.update(a=f"{sweep_a}/{model_a}", b=f"{sweep_b}/{model_b}", seeds=list(seeds), data=data_desc,
