@@ -17,9 +17,11 @@ __all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
 
 # The paper's training as first implemented: plain Adam at a constant rate, the raw
 # parameters evaluated, positions as summed displacements (no constant-velocity residual),
-# every future step alike in the loss, positions alone into the encoder.
+# every future step alike in the loss, positions alone into the encoder, one encoder shared
+# by the target and its neighbours.
 PAPER_RECIPE = {"lr": 1e-3, "schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement",
-                "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum"}
+                "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum",
+                "nbr_encoder": "shared"}
 
 # name -> (model, switches: ablation switches and training options)
 VARIANTS = {

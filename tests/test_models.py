@@ -197,9 +197,11 @@ def test_second_batch_of_same_shapes_does_not_retrace(prepared):
     assert step._cache_size() == 1
 
 
-# Exact parameter counts of every named model at the default sizes.
-PARAM_COUNTS = {"cv": 0, "v_lstm": 163_394, "s_lstm": 373_394, "cs_lstm": 213_650, "nls_lstm": 193_810,
-                "gisnet": 230_034}
+# Exact parameter counts of every named model at the default sizes (the neighbour models' own
+# encoder for the neighbours' histories: 24,992 of them; the paper's shared one has none).
+PARAM_COUNTS = {"cv": 0, "v_lstm": 163_394, "s_lstm": 398_386, "cs_lstm": 238_642, "nls_lstm": 218_802,
+                "gisnet": 255_026}
+NBR_ENCODER_PARAMS = 4 * 32 + 32 + 4 * 64 * (32 + 64) + 4 * 64  # embedding 4 -> 32, LSTM 32 -> 64, one bias a gate
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
@@ -214,7 +216,8 @@ def test_ablation_switches_change_the_model(prepared):
                                                                      b)["params"]))
     base = count()
     assert count(use_info=False) == PARAM_COUNTS["cs_lstm"]
-    assert count(enc_input="position") == base - 2 * 32  # the embedding's two velocity inputs
+    assert count(nbr_encoder="shared") == base - NBR_ENCODER_PARAMS
+    assert count(enc_input="position") == base - 2 * 2 * 32  # each encoder embedding's two velocity inputs
     assert count(enc_input="position_velocity") == base
     assert count(gcn_layers=3) == base + 64 * 64
     assert count(gcn_width=32) != base
@@ -320,12 +323,12 @@ def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeyp
 
 @pytest.mark.parametrize("name", ["cs_lstm", "gisnet"])
 def test_a_separate_neighbour_encoder_is_the_shared_one_with_its_own_weights(name, prepared):
-    """--nbr-encoder separate: the neighbours' histories go through an LSTM of their own. Given
+    """--nbr-encoder separate (the default): the neighbours' histories go through an LSTM of their own. Given
     the target encoder's weights it is the paper's shared encoder, to the bit; its own weights
     reach the output through the neighbours only, and the target's encoder takes no gradient
     from the neighbour branches in cs_lstm."""
     b = small_batch(prepared[0], 8)
-    shared, separate = create_model(name), create_model(model_config(name, nbr_encoder="separate"))
+    shared, separate = (create_model(model_config(name, nbr_encoder=kind)) for kind in ("shared", "separate"))
     v = _vars(separate, b)
     p = v["params"]
     assert jax.tree.map(jnp.shape, p["nbr_encoder"]) == jax.tree.map(jnp.shape, p["encoder"])

@@ -364,6 +364,38 @@ def test_the_relative_velocity_and_averaged_grid_defaults_name_new_runs_and_leav
         assert (m.enc_input, m.social_norm) == ("position", "sum")
 
 
+def test_the_separate_neighbour_encoder_is_the_default_names_new_runs_and_leaves_v_lstm_and_cv_as_they_were(
+        tmp_path):
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.ablation import VARIANTS
+    from gisnet_jax.errors import ConfigMismatchError
+
+    for name in ("gisnet", "cs_lstm", "nls_lstm"):  # docs/recipe.md, section 23
+        assert model_config(name).nbr_encoder == "separate"
+        # named as if the flag were given, so a new default run never meets an old one's workdir
+        assert TrainConfig(model=name).run_name() == TrainConfig(model=name, nbr_encoder="separate").run_name()
+        assert TrainConfig(model=name).run_name() != TrainConfig(model=name, nbr_encoder="shared").run_name()
+    assert model_config("gisnet", social="none").nbr_encoder == "separate"  # x_info still encodes neighbours
+    # without neighbour histories there is nothing to encode: the model and its name are as before
+    for name in ("v_lstm", "cv"):
+        assert model_config(name).nbr_encoder == "shared"
+        assert model_config(name) == model_config(name, nbr_encoder="separate")
+    assert TrainConfig(model="v_lstm").run_name() == "v_lstm-e9705149"  # its name before the change
+    for model in ("gisnet", "cs_lstm"):  # the paper's recipe keeps the paper's shared encoder
+        assert VARIANTS[f"{model}-paper_recipe"][1]["nbr_encoder"] == "shared"
+    # a workdir trained at the previous default resumes with the old value given, and only so
+    was = dict(dataclasses.asdict(model_config("gisnet")), nbr_encoder="shared")
+    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": was}))
+    with pytest.raises(ConfigMismatchError, match="nbr_encoder: 'shared' there, 'separate' now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig())
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_encoder="shared")) == "resume"
+    # and a run given the flag when it was an option is the default run now
+    given = dict(dataclasses.asdict(model_config("gisnet")))
+    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig(nbr_encoder="separate").to_dict(),
+                                                      "model_config": given}))
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig()) == "resume"
+
+
 def test_a_workdir_of_the_target_velocity_default_resumes_with_both_old_values_given(tmp_path):
     import gisnet_jax.training.workdir as wdmod
     from gisnet_jax.errors import ConfigMismatchError

@@ -20,10 +20,15 @@ needs_two = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 CPU devic
 
 
 def _close(a, b, rtol=1e-5):
-    """Leaves of two trees equal to `rtol` relative to each leaf's scale (at least 1e-3: the
-    fuse layer's bias, zero in exact arithmetic under batch norm, holds only float noise)."""
+    """Leaves of two trees equal to `rtol` relative to each leaf's scale (at least 1e-3). The
+    fuse layer's bias is zero in exact arithmetic under batch norm and holds only float noise
+    (a few 1e-9 after 20 steps), which no two reduction orders share: there both trees must
+    hold noise alone."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        if jax.tree_util.keystr(path).endswith("['fuse']['bias']"):
+            assert max(np.max(np.abs(x)), np.max(np.abs(y))) < 1e-6, jax.tree_util.keystr(path)
+            continue
         scale = max(np.max(np.abs(y)), 1e-3)
         assert np.max(np.abs(x - y)) <= rtol * scale, (jax.tree_util.keystr(path), np.max(np.abs(x - y)) / scale)
 
@@ -124,14 +129,14 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     peak learning rate of 1e-3, which the run is given; the default 4e-3 amplifies the drift
     faster (3e-4 two steps after the resume). The default model's averaged grid and relative
     velocity amplify it too (5e-4 three steps after the resume, 1.5e-2 at step 20: Adam turns
-    float-level differences of tiny gradients into whole steps), so the run trains the previous
-    default's model, whose drift stays within those bounds; resuming does not depend on the
-    model."""
+    float-level differences of tiny gradients into whole steps), so the run trains an earlier
+    default's model (the target's velocity alone, summed windows, one shared encoder), whose
+    drift stays within those bounds; resuming does not depend on the model."""
     from gisnet_jax.training import TrainConfig, train_and_evaluate
 
     cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
                       eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3,
-                      enc_input="position_target_velocity", social_norm="sum")
+                      enc_input="position_target_velocity", social_norm="sum", nbr_encoder="shared")
     quiet = dict(log=lambda *a: None, progress=False)
 
     def record(into):

@@ -1,8 +1,9 @@
-"""Trajectory encoder: one LSTM with shared weights over every vehicle's history (Fig. 2, left).
+"""Trajectory encoder: an LSTM over each vehicle's history (Fig. 2, left).
 
-The LSTM (`gisnet_jax.models.lstm.lstm_final`) runs over the flat set of all vehicles of a
-batch (targets and the neighbour budget together), so the work is proportional to the real
-neighbour count, not to 39 cells per scene.
+The LSTM (`gisnet_jax.models.lstm.lstm_final`) runs over a flat set of vehicles (the paper's
+shared encoder: targets and the neighbour budget of a batch together; by default the
+neighbours have an encoder of their own, a second instance), so the work is proportional to
+the real neighbour count, not to 39 cells per scene.
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ class DenseParams(nn.Module):
 
 
 class TrajectoryEncoder(nn.Module):
-    """Embeds (x, y) per step (Dense + LeakyReLU), then encodes with the shared LSTM.
+    """Embeds (x, y) per step (Dense + LeakyReLU), then encodes with the LSTM.
 
     Input: histories [V, 16, 2] in feet relative to the target's position at t.
     Output: encodings [V, enc_dim].

@@ -1,6 +1,7 @@
 """The assembled models: GISNet and the Table I baselines that share its blocks.
 
-    encoder (shared LSTM) -> x_traj (target) + neighbour encodings
+    encoder LSTM -> x_traj (target); the neighbours' LSTM (by default their own; the paper's
+    shares the target's) -> neighbour encodings
     neighbour encodings -> 13 x 3 grid -> social net -> x_social
     target + neighbours -> star-graph GCN -> x_info
     [x_traj, x_social, x_info] -> Dense, batch norm, LeakyReLU, dropout -> LSTM decoder -> 25 x (x, y)
@@ -98,10 +99,11 @@ class ModelConfig:
     # (v_lstm); "lecun": flax's default, as every other layer (the paper's). The silent
     # branches enter as they learn. Without x_info, "zero_info" is "lecun" and recorded so
     nbr_fuse_init: str = "zero_info"
-    # the LSTM that encodes the neighbours' histories: "shared" (paper) with the target's, or a
-    # "separate" one of the same size, so that x_traj's encoder is trained by the target's own
-    # path alone, as in v_lstm (not in the paper)
-    nbr_encoder: str = "shared"
+    # the LSTM that encodes the neighbours' histories: "separate" (default; not in the paper;
+    # docs/recipe.md, sections 20, 22 and 23): one of their own, of the same size, so that
+    # x_traj's encoder is trained by the target's own path alone, as in v_lstm; or "shared"
+    # (the paper's) with the target's. Without neighbour branches it is "shared", recorded so
+    nbr_encoder: str = "separate"
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
     head: str = "deterministic"
@@ -172,6 +174,8 @@ class ModelConfig:
             object.__setattr__(self, "nbr_fuse_init", "lecun")
         if self.enc_input == "position_relative_velocity" and not self.needs_neighbours:  # no neighbour rows
             object.__setattr__(self, "enc_input", "position_target_velocity")
+        if not self.needs_neighbours or self.name == "cv":  # no neighbour histories to encode
+            object.__setattr__(self, "nbr_encoder", "shared")
         if self.social != "conv":  # no conv windows to average
             object.__setattr__(self, "social_norm", "sum")
         if not self.use_info or self.graph != "star":  # no star-graph propagation to normalise

@@ -170,7 +170,7 @@ _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": Non
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun",
-                      "social_norm": "sum"}
+                      "social_norm": "sum", "nbr_encoder": "shared"}
 
 
 def build_model(config: TrainConfig):
@@ -237,8 +237,9 @@ ABLATION_FLAGS = (
                                                                            "model starts as v_lstm); lecun (drawn like "
                                                                            "every other weight, the paper's)")),
     ("--nbr-encoder", "nbr_encoder", dict(choices=NBR_ENCODERS, help="the LSTM of the neighbours' histories: "
-                                                                     "shared with the target's (paper, default) or a "
-                                                                     "separate one of the same size (not in the paper)")),
+                                                                     "a separate one of the same size (default; not "
+                                                                     "in the paper) or shared with the target's "
+                                                                     "(paper)")),
     ("--social-norm", "social_norm", dict(choices=SOCIAL_NORMS, help="the social conv's windows: occupancy "
                                                                      "(default: averaged over the occupied cells, "
                                                                      "so that dense scenes stay in the range of "
