@@ -68,6 +68,17 @@ def test_readme_command_runs(cmd, synth_dir, tmp_path):
     assert r.returncode == 0, (cmd, err[-2000:])
 
 
+def _model_flags(argv) -> list[str]:
+    """The options of an ablation command line but its folders, data, variants and seeds."""
+    out, skip = [], False
+    for a in argv[3:]:
+        if a.startswith("--"):
+            skip = a in ("--workdir", "--data-dir", "--init-from", "--models", "--seeds")
+        if not skip:
+            out.append(a)
+    return out
+
+
 def _start(cmd, synth_dir, tmp_path):
     from gisnet_jax.ablation import VARIANTS
 
@@ -82,8 +93,9 @@ def _start(cmd, synth_dir, tmp_path):
         names = list(itertools.takewhile(lambda a: not a.startswith("--"), argv[argv.index("--models") + 1:]))
         assert names and set(names) <= set(VARIANTS), names
         argv += ["--models", "cv", names[-1]]
-        if "--init-from" in argv:  # the sweep it starts from, as README's command for it makes one
-            source = ["--workdir", argv[argv.index("--init-from") + 1], "--models", names[-1], "--data-dir", str(synth_dir)]
+        if "--init-from" in argv:  # the sweep it starts from, as README's command for it makes one: the same model
+            source = ["--workdir", argv[argv.index("--init-from") + 1], "--models", names[-1], "--data-dir", str(synth_dir),
+                      *_model_flags(argv)]
             r = subprocess.run([sys.executable, "-m", "experiments.ablation", *source, *TINY["ablation"]],
                                capture_output=True, text=True, cwd=tmp_path)
             assert r.returncode == 0, r.stderr[-2000:]
