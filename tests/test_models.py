@@ -30,26 +30,41 @@ def _random_graph_batch(rng, b, max_k, feat=5):
     return ks, xt, xn, scene, mask
 
 
-def _dense_gcn(x, a_hat, weights, norm="symmetric"):
+def _dense_gcn(x, a_hat, weights, norm="symmetric", readout="node"):
+    """Node 0 (the target) of the dense GCN; with readout "neighbours" its own term left out of
+    the last layer's sum, the operator's entries as they were; with "node_with_neighbours"
+    zeros for a target alone."""
     d = a_hat.sum(1)
     op = a_hat / np.sqrt(np.outer(d, d)) if norm == "symmetric" else a_hat / d[:, None]
     h = x
     for i, w in enumerate(weights):
-        h = op @ h @ w
+        last = op.copy()
+        if i == len(weights) - 1 and readout == "neighbours":
+            last[0, 0] = 0.0
+        h = last @ h @ w
         if i < len(weights) - 1:
             h = np.maximum(h, 0.0)
-    return h
+    return np.zeros_like(h) if readout == "node_with_neighbours" and len(x) == 1 else h
 
 
-@pytest.mark.parametrize("graph,norm", [("star", "symmetric"), ("star", "mean"), ("full", "symmetric")])
+@pytest.mark.parametrize("graph,norm,readout", [("star", "symmetric", "node"), ("star", "mean", "node"),
+                                                ("star", "symmetric", "neighbours"), ("star", "mean", "neighbours"),
+                                                ("star", "symmetric", "node_with_neighbours"),
+                                                ("full", "symmetric", "node")])
 @pytest.mark.parametrize("layers", [1, 2, 3])
-def test_gcn_equals_dense_formula(graph, norm, layers):
+def test_gcn_equals_dense_formula(graph, norm, readout, layers):
     """The paper's eq. 6 (D^-1/2 (A+I) D^-1/2 H W), or with --gcn-norm mean D^-1 (A+I) H W,
-    scene by scene against dense matrices."""
+    scene by scene against dense matrices; with --gcn-readout neighbours the target's own term
+    is left out of the last layer, so that a target without neighbours gets zeros, and with
+    node_with_neighbours such a target alone gets zeros."""
     rng = np.random.default_rng(layers)
     b = 6
     ks, xt, xn, scene, mask = _random_graph_batch(rng, b, 9)
-    gcn = GCN(layers=layers, width=7, graph=graph, norm=norm)
+    if readout != "node":
+        ks[0] = 0  # a target without neighbours: x_info is zero
+        scene[scene == 0] = b
+        mask = mask & (scene < b)
+    gcn = GCN(layers=layers, width=7, graph=graph, norm=norm, readout=readout)
     v = gcn.init(jax.random.PRNGKey(0), xt, xn, np.ones(b, bool), scene, mask)
     out = np.asarray(gcn.apply(v, xt, xn, np.ones(b, bool), scene, mask))
     ws = [np.asarray(v["params"][f"w{i}"]["kernel"]) for i in range(layers)]
@@ -62,7 +77,10 @@ def test_gcn_equals_dense_formula(graph, norm, layers):
             a_hat = a + np.eye(n)
         else:
             a_hat = np.ones((n, n))
-        np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws, norm)[0], rtol=2e-5, atol=2e-5)
+        np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws, norm, readout)[0], rtol=2e-5, atol=2e-5)
+    if readout != "node":
+        np.testing.assert_array_equal(out[0], 0.0)
+        assert np.abs(out[ks > 0]).min(axis=1).max() > 0.0
 
 
 def test_mean_gcn_norm_gives_a_crowd_of_like_vehicles_the_output_of_one():
@@ -91,6 +109,16 @@ def test_gcn_norm_is_recorded_only_where_a_star_graph_propagates():
     assert model_config("cs_lstm", gcn_norm="mean").gcn_norm == "symmetric"  # no GCN
     with pytest.raises(ValueError, match="GCN normalisation"):
         model_config("gisnet", gcn_norm="row")
+    assert model_config("gisnet", gcn_readout="neighbours").gcn_readout == "neighbours"
+    assert model_config("gisnet", gcn_readout="neighbours", graph="full").gcn_readout == "node"
+    assert model_config("cs_lstm", gcn_readout="neighbours").gcn_readout == "node"
+    with pytest.raises(ValueError, match="GCN readout"):
+        model_config("gisnet", gcn_readout="all")
+    assert model_config("gisnet", gcn_target_encoder="neighbour").gcn_target_encoder == "neighbour"
+    for name, kw in (("gisnet", {"nbr_encoder": "shared"}), ("cs_lstm", {}), ("v_lstm", {})):  # nothing to choose
+        assert model_config(name, gcn_target_encoder="neighbour", **kw).gcn_target_encoder == "target"
+    with pytest.raises(ValueError, match="GCN target encoder"):
+        model_config("gisnet", gcn_target_encoder="both")
 
 
 def _pad_batch(b: Batch, extra_nbrs: int, extra_scenes: int) -> Batch:
@@ -345,6 +373,25 @@ def test_a_separate_neighbour_encoder_is_the_shared_one_with_its_own_weights(nam
             return max(float(jnp.abs(x).max()) for x in jax.tree.leaves(jax.grad(loss)(p["encoder"])))
         assert grad_norm(separate) == 0.0
         assert grad_norm(shared) > 0.0
+
+
+def test_the_gcn_target_node_through_the_neighbour_encoder(prepared):
+    """--gcn-target-encoder neighbour: the target's own graph node is encoded by the neighbours'
+    LSTM. With that LSTM tied to the target's it is the default model, to the bit; untied, the
+    neighbours' LSTM reaches x_info even in scenes without neighbours, which by default it does not."""
+    b = small_batch(prepared[0], 8)
+    default, node = (create_model(model_config("gisnet", gcn_target_encoder=kind)) for kind in ("target", "neighbour"))
+    v = _vars(node, b)
+    p = v["params"]
+    assert jax.tree.map(jnp.shape, p) == jax.tree.map(jnp.shape, _vars(default, b)["params"])
+    tied = {**v, "params": {**p, "nbr_encoder": p["encoder"]}}
+    np.testing.assert_array_equal(node.apply(tied, b), default.apply(tied, b))
+    fuse = p["fuse"]["kernel"]  # x_info's rows start at zero: give them weight so that x_info shows
+    live = {**v, "params": {**p, "fuse": {**p["fuse"], "kernel": fuse.at[-64:].set(0.1)}}}
+    other = {**live, "params": {**live["params"], "nbr_encoder": jax.tree.map(lambda x: 2.0 * x, p["nbr_encoder"])}}
+    no_nbrs = b._replace(nbr_mask=jnp.zeros_like(b.nbr_mask))
+    assert np.abs(np.asarray(node.apply(live, no_nbrs)) - np.asarray(node.apply(other, no_nbrs))).max() > 1e-4
+    np.testing.assert_array_equal(default.apply(live, no_nbrs), default.apply(other, no_nbrs))
 
 
 @pytest.mark.parametrize("name, init, live", [("cs_lstm", "zero", 32), ("gisnet", "zero", 32),

@@ -22,7 +22,7 @@ MODEL_NAMES = tuple(_BASE)
 ABLATION_FIELDS = ("use_traj", "social", "use_info", "gcn_layers", "gcn_width", "graph", "decoder", "dropout",
                    "fuse_norm", "branch_norm", "output", "enc_input", "head", "maneuvers", "nbr_dropout",
                    "gcn_cell_embed", "augment", "nbr_fuse_init", "maneuver_branches", "nbr_encoder", "hist_noise_ft",
-                   "social_norm", "gcn_norm")
+                   "social_norm", "gcn_norm", "gcn_target_encoder", "gcn_readout")
 
 
 def model_config(name: str, **overrides) -> ModelConfig:
@@ -59,7 +59,8 @@ def create_model(config: ModelConfig | str, axis_name: str | None = None):
 LEGACY_MODEL_FIELDS = {"enc_input": "position", "branch_norm": False, "head": "deterministic", "maneuvers": False,
                        "nbr_dropout": 0.0, "gcn_cell_embed": False, "augment": "none",
                        "nbr_fuse_init": "lecun", "maneuver_branches": "labelled", "nbr_encoder": "shared",
-                       "hist_noise_ft": 0.0, "social_norm": "sum", "gcn_norm": "symmetric"}
+                       "hist_noise_ft": 0.0, "social_norm": "sum", "gcn_norm": "symmetric",
+                       "gcn_target_encoder": "target", "gcn_readout": "node"}
 
 
 def legacy_fuse_norm(batch_norm):

@@ -21,7 +21,7 @@ import flax.linen as nn
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
-from gisnet_jax.models.graph import GCN, GCN_NORMS
+from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
                                      social_grid)
@@ -29,7 +29,8 @@ from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSo
 Array = jax.Array
 
 __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
-           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS"]
+           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS",
+           "GCN_TARGET_ENCODERS"]
 
 SOCIAL_KINDS = ("none", "conv", "fc", "attention")
 OUTPUT_KINDS = ("displacement", "position", "cv_residual", "cv_acceleration")
@@ -40,6 +41,7 @@ HEADS = ("deterministic", "gaussian")
 AUGMENTS = ("none", "mirror")
 NBR_FUSE_INITS = ("lecun", "zero", "zero_info")
 NBR_ENCODERS = ("shared", "separate")
+GCN_TARGET_ENCODERS = ("target", "neighbour")
 MANEUVER_BRANCHES = ("labelled", "labelled_and_likeliest", "labelled_and_likeliest_mean")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
@@ -64,6 +66,13 @@ class ModelConfig:
     # does not grow with the number of vehicles around; docs/recipe.md, section 18). Without
     # the star graph's GCN it is "symmetric", recorded so
     gcn_norm: str = "symmetric"
+    # the star graph's output at the target, x_info: "node" (the paper's: the last layer sums
+    # its own features and its neighbours'); not in the paper: "neighbours" (its self loop left
+    # out of that sum, so that x_info is what reaches the target from its neighbours alone, zero
+    # without them, as an empty grid gives x_social a constant) or "node_with_neighbours" (the
+    # paper's where the target has a neighbour, zero where it has none). See
+    # graph.GCN_READOUTS. Without the star graph's GCN it is "node"
+    gcn_readout: str = "node"
     decoder: str = "repeat"  # "repeat" or "autoregressive"
     emb_dim: int = 32
     enc_dim: int = 64
@@ -104,6 +113,12 @@ class ModelConfig:
     # x_traj's encoder is trained by the target's own path alone, as in v_lstm; or "shared"
     # (the paper's) with the target's. Without neighbour branches it is "shared", recorded so
     nbr_encoder: str = "separate"
+    # with the separate neighbour encoder, the LSTM that encodes the target's own node of the
+    # graph: "target" (default): the target's encoder, whose encoding is also x_traj's;
+    # "neighbour" (not in the paper): the neighbours' encoder, so that every node of the graph
+    # lies in one representation space, as the paper's shared LSTM intends, while x_traj keeps
+    # an encoder of its own. With the shared encoder, or without the GCN, it is "target", recorded so
+    gcn_target_encoder: str = "target"
     # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
     # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
     head: str = "deterministic"
@@ -155,6 +170,11 @@ class ModelConfig:
             raise ValueError(f"unknown neighbour fuse init {self.nbr_fuse_init!r}; valid: {', '.join(NBR_FUSE_INITS)}")
         if self.nbr_encoder not in NBR_ENCODERS:
             raise ValueError(f"unknown neighbour encoder {self.nbr_encoder!r}; valid: {', '.join(NBR_ENCODERS)}")
+        if self.gcn_readout not in GCN_READOUTS:
+            raise ValueError(f"unknown GCN readout {self.gcn_readout!r}; valid: {', '.join(GCN_READOUTS)}")
+        if self.gcn_target_encoder not in GCN_TARGET_ENCODERS:
+            raise ValueError(f"unknown GCN target encoder {self.gcn_target_encoder!r}; valid: "
+                             f"{', '.join(GCN_TARGET_ENCODERS)}")
         if self.nbr_fuse_init != "lecun" and not self.fuse_dim:
             raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
         if self.augment not in AUGMENTS:
@@ -176,10 +196,13 @@ class ModelConfig:
             object.__setattr__(self, "enc_input", "position_target_velocity")
         if not self.needs_neighbours or self.name == "cv":  # no neighbour histories to encode
             object.__setattr__(self, "nbr_encoder", "shared")
+        if self.nbr_encoder == "shared" or not self.use_info:  # one encoder, or no graph: nothing to choose
+            object.__setattr__(self, "gcn_target_encoder", "target")
         if self.social != "conv":  # no conv windows to average
             object.__setattr__(self, "social_norm", "sum")
         if not self.use_info or self.graph != "star":  # no star-graph propagation to normalise
             object.__setattr__(self, "gcn_norm", "symmetric")
+            object.__setattr__(self, "gcn_readout", "node")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
             object.__setattr__(self, "maneuver_branches", "labelled")
         if self.maneuvers and self.head != "gaussian":
@@ -238,12 +261,19 @@ class TrajectoryModel(nn.Module):
             inp = encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input, batch.nbr_scene)
             if cfg.nbr_encoder == "separate":
                 target_enc = encoder(inp[:b])
-                nbr_enc = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")(inp[b:])
+                nbr_encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")
+                if cfg.gcn_target_encoder == "neighbour":  # the targets' graph nodes in the same pass
+                    enc = nbr_encoder(inp)
+                    gcn_target_enc, nbr_enc = enc[:b], enc[b:]
+                else:
+                    nbr_enc = nbr_encoder(inp[b:])
             else:  # one pass of the shared LSTM over targets and the neighbour budget together
                 enc = encoder(inp)
                 target_enc, nbr_enc = enc[:b], enc[b:]
         else:
             target_enc, nbr_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input)), None
+        if cfg.gcn_target_encoder != "neighbour":
+            gcn_target_enc = target_enc
         feats = []
         if cfg.use_traj:
             feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
@@ -261,8 +291,10 @@ class TrajectoryModel(nn.Module):
             feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
                                                           batch.nbr_mask))
         if cfg.use_info:
-            feats.append(GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, name="gcn")(
-                target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask, batch.nbr_cell))
+            gcn = GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, cfg.gcn_readout,
+                      name="gcn")
+            feats.append(gcn(
+                gcn_target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask, batch.nbr_cell))
         if cfg.branch_norm:
             feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
         x = jnp.concatenate(feats, axis=-1)

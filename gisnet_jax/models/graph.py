@@ -31,8 +31,15 @@ Array = jax.Array
 N_CELLS = GRID_ROWS * GRID_COLS
 
 GCN_NORMS = ("symmetric", "mean")
+# the target's output, x_info: "node" (the paper's: the last layer sums itself and its
+# neighbours, as every layer does); not in the paper: "neighbours": the target's own self loop
+# left out of the last layer's sum (its weight in the degrees kept), so that x_info holds what
+# reaches the target from its neighbours alone and is zero without them; "node_with_neighbours":
+# the paper's output where the target has a neighbour, zero where it has none (a graph of one
+# vehicle shares nothing, and its output would be a second path for the target's own encoding)
+GCN_READOUTS = ("node", "neighbours", "node_with_neighbours")
 
-__all__ = ["GCN_NORMS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
+__all__ = ["GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
 
 
 class StarGraph(NamedTuple):
@@ -63,9 +70,10 @@ def star_graph(sample_mask: Array, nbr_scene: Array, nbr_mask: Array) -> StarGra
     return StarGraph(g, weight)
 
 
-def gcn_propagate(g: StarGraph, hw: Array, norm: str = "symmetric") -> Array:
+def gcn_propagate(g: StarGraph, hw: Array, norm: str = "symmetric", drop_target_self: bool = False) -> Array:
     """D^-1/2 (A+I) D^-1/2 ("symmetric", the paper's) or D^-1 (A+I) ("mean") applied to node
-    features hw [V, F] by segment sums over edges."""
+    features hw [V, F] by segment sums over edges. `drop_target_self`: the targets' self loops
+    carry no message (the degrees still count them)."""
     s, r, w = g.graph.senders, g.graph.receivers, g.edge_weight
     v = hw.shape[0]
     deg = jax.ops.segment_sum(w, r, num_segments=v)
@@ -76,6 +84,8 @@ def gcn_propagate(g: StarGraph, hw: Array, norm: str = "symmetric") -> Array:
         coef = w * jnp.where(deg > 0, 1.0 / jnp.maximum(deg, 1e-12), 0.0)[r]
     else:
         raise ValueError(f"unknown GCN normalisation {norm!r}; valid: {', '.join(GCN_NORMS)}")
+    if drop_target_self:  # nodes 0 .. B-1 are the targets (B: the graphs, padding's one aside)
+        coef = jnp.where((s == r) & (r < g.graph.n_node.shape[0] - 1), 0.0, coef)
     return jax.ops.segment_sum(hw[s] * coef[:, None], r, num_segments=v)
 
 
@@ -95,6 +105,8 @@ class GCN(nn.Module):
     graph: "star" (the paper's) or "full" (fully connected scene graph).
     norm: the star graph's propagation, "symmetric" (the paper's) or "mean" (see the module
     docstring); the fully connected graph's is a mean either way.
+    readout: the star graph's last layer at the targets, "node" (the paper's) or "neighbours"
+    (see GCN_READOUTS).
     """
 
     layers: int = 2
@@ -104,6 +116,7 @@ class GCN(nn.Module):
     # features, so that the propagation can tell the leader from a follower (not in the paper)
     cell_embed: bool = False
     norm: str = "symmetric"
+    readout: str = "node"
 
     @nn.compact
     def __call__(self, target_enc: Array, nbr_enc: Array, sample_mask: Array, nbr_scene: Array,
@@ -116,15 +129,18 @@ class GCN(nn.Module):
         h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
         if self.graph == "star":
             g = star_graph(sample_mask, nbr_scene, nbr_mask)
-            prop = lambda hw: gcn_propagate(g, hw, self.norm)
+            prop = lambda hw, last=False: gcn_propagate(g, hw, self.norm, last and self.readout == "neighbours")
         elif self.graph == "full":
             node_scene = jnp.concatenate([jnp.arange(b), jnp.where(nbr_mask, nbr_scene, b), jnp.array([b])])
             node_mask = jnp.concatenate([sample_mask, nbr_mask, jnp.array([False])])
-            prop = lambda hw: fully_connected_propagate(hw, node_scene, node_mask, b)
+            prop = lambda hw, last=False: fully_connected_propagate(hw, node_scene, node_mask, b)
         else:
             raise ValueError(f"unknown graph {self.graph!r}; valid: 'star', 'full'")
         for i in range(self.layers):
-            h = prop(nn.Dense(self.width, use_bias=False, name=f"w{i}")(h))
+            h = prop(nn.Dense(self.width, use_bias=False, name=f"w{i}")(h), last=i == self.layers - 1)
             if i < self.layers - 1:
                 h = nn.relu(h)
+        if self.graph == "star" and self.readout == "node_with_neighbours":
+            has = jax.ops.segment_sum(nbr_mask.astype(h.dtype), jnp.where(nbr_mask, nbr_scene, b), num_segments=b + 1)
+            return jnp.where(has[:b, None] > 0, h[:b], 0.0)
         return h[:b]

@@ -14,9 +14,9 @@ import json
 from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
-from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, HEADS, MANEUVER_BRANCHES, NBR_ENCODERS,
-                                     NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
-from gisnet_jax.models.graph import GCN_NORMS
+from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, GCN_TARGET_ENCODERS, HEADS, MANEUVER_BRANCHES,
+                                     NBR_ENCODERS, NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
+from gisnet_jax.models.graph import GCN_NORMS, GCN_READOUTS
 from gisnet_jax.models.social import SOCIAL_NORMS
 
 __all__ = ["TrainConfig", "SCHEDULES", "VAL_AVERAGES", "build_model", "train_config_from_dict", "add_flags",
@@ -61,6 +61,8 @@ class TrainConfig:
     hist_noise_ft: float | None = None
     social_norm: str | None = None
     gcn_norm: str | None = None
+    gcn_target_encoder: str | None = None
+    gcn_readout: str | None = None
     # data
     data_dir: str | None = None  # None: the embedded synthetic default
     synthetic_minutes: float = 5.0
@@ -165,7 +167,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
+            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "gcn_target_encoder": None, "gcn_readout": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
             "val_average": "arithmetic"}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
@@ -225,6 +227,12 @@ ABLATION_FLAGS = (
                                                            "paper's D^-1/2 (A+I) D^-1/2) or mean (D^-1 (A+I): "
                                                            "x_info does not grow with the number of "
                                                            "neighbours; not in the paper)")),
+    ("--gcn-readout", "gcn_readout", dict(choices=GCN_READOUTS, help="x_info, the star graph's output at the "
+                                                                     "target: node (the paper's), neighbours (its "
+                                                                     "own self loop left out of the last layer) or "
+                                                                     "node_with_neighbours (the paper's, zero for "
+                                                                     "a target without neighbours); the last two "
+                                                                     "not in the paper")),
     ("--graph", "graph", dict(choices=["star", "full"], help="scene graph: star (paper) or fully connected")),
     ("--decoder", "decoder", dict(choices=["repeat", "autoregressive"], help="decoder input")),
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
@@ -240,6 +248,11 @@ ABLATION_FLAGS = (
                                                                      "a separate one of the same size (default; not "
                                                                      "in the paper) or shared with the target's "
                                                                      "(paper)")),
+    ("--gcn-target-encoder", "gcn_target_encoder", dict(choices=GCN_TARGET_ENCODERS, help="with the separate "
+                                                   "neighbour encoder, the LSTM of the target's own graph node: "
+                                                   "the target's (default; its encoding is also x_traj's) or the "
+                                                   "neighbours' (every graph node in one representation space; "
+                                                   "not in the paper)")),
     ("--social-norm", "social_norm", dict(choices=SOCIAL_NORMS, help="the social conv's windows: occupancy "
                                                                      "(default: averaged over the occupied cells, "
                                                                      "so that dense scenes stay in the range of "
