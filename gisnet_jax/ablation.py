@@ -37,6 +37,7 @@ VARIANTS = {
     "gisnet-gcn1": ("gisnet", {"gcn_layers": 1}),
     "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
+    "gisnet-self_graph": ("gisnet", {"graph": "self"}),  # x_info's layers without the sharing
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
     "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
     # probabilistic output: a bivariate normal per step (MSE, then NLL)

@@ -50,10 +50,11 @@ def _dense_gcn(x, a_hat, weights, norm="symmetric", readout="node"):
 @pytest.mark.parametrize("graph,norm,readout", [("star", "symmetric", "node"), ("star", "mean", "node"),
                                                 ("star", "symmetric", "neighbours"), ("star", "mean", "neighbours"),
                                                 ("star", "symmetric", "node_with_neighbours"),
-                                                ("full", "symmetric", "node")])
+                                                ("full", "symmetric", "node"), ("self", "symmetric", "node")])
 @pytest.mark.parametrize("layers", [1, 2, 3])
 def test_gcn_equals_dense_formula(graph, norm, readout, layers):
-    """The paper's eq. 6 (D^-1/2 (A+I) D^-1/2 H W), or with --gcn-norm mean D^-1 (A+I) H W,
+    """The paper's eq. 6 (D^-1/2 (A+I) D^-1/2 H W), or with --gcn-norm mean D^-1 (A+I) H W
+    (with --graph full A + I is all ones, with --graph self A = 0),
     scene by scene against dense matrices; with --gcn-readout neighbours the target's own term
     is left out of the last layer, so that a target without neighbours gets zeros, and with
     node_with_neighbours such a target alone gets zeros."""
@@ -75,6 +76,8 @@ def test_gcn_equals_dense_formula(graph, norm, readout, layers):
             a = np.zeros((n, n))
             a[0, 1:] = a[1:, 0] = 1.0
             a_hat = a + np.eye(n)
+        elif graph == "self":  # no edges: the target's own encoding alone
+            a_hat = np.eye(n)
         else:
             a_hat = np.ones((n, n))
         np.testing.assert_allclose(out[s], _dense_gcn(x, a_hat, ws, norm, readout)[0], rtol=2e-5, atol=2e-5)

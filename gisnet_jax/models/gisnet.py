@@ -21,7 +21,7 @@ import flax.linen as nn
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
-from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS
+from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS, GRAPHS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
                                      social_grid)
@@ -59,7 +59,7 @@ class ModelConfig:
     use_info: bool = True  # x_info: the GCN branch
     gcn_layers: int = 2
     gcn_width: int = 64
-    graph: str = "star"  # "star" (paper) or "full"
+    graph: str = "star"  # "star" (paper), "full" or "self" (no edges: a control; see graph.GRAPHS)
     gcn_cell_embed: bool = False  # the GCN's nodes also carry an embedding of their grid cell (not in the paper)
     # the star graph's propagation: "symmetric" (the paper's D^-1/2 (A+I) D^-1/2) or "mean"
     # (D^-1 (A+I), not in the paper: each node averages itself and its neighbours, so x_info
@@ -154,8 +154,8 @@ class ModelConfig:
     def __post_init__(self):
         if self.social not in SOCIAL_KINDS:
             raise ValueError(f"unknown social branch {self.social!r}; valid: {', '.join(SOCIAL_KINDS)}")
-        if self.graph not in ("star", "full"):
-            raise ValueError(f"unknown graph {self.graph!r}; valid: star, full")
+        if self.graph not in GRAPHS:
+            raise ValueError(f"unknown graph {self.graph!r}; valid: {', '.join(GRAPHS)}")
         if self.decoder not in ("repeat", "autoregressive"):
             raise ValueError(f"unknown decoder {self.decoder!r}; valid: repeat, autoregressive")
         if self.output not in OUTPUT_KINDS:

@@ -31,6 +31,11 @@ Array = jax.Array
 N_CELLS = GRID_ROWS * GRID_COLS
 
 GCN_NORMS = ("symmetric", "mean")
+# the scene graph: "star" (the paper's), "full" (every vehicle of a scene joined to every other),
+# or "self" (no edges, Â = I: every vehicle a graph of its own, so x_info is the GCN's layers
+# applied to the target's encoding alone; a control for what the graph branch adds by its
+# weights without sharing anything)
+GRAPHS = ("star", "full", "self")
 # the target's output, x_info: "node" (the paper's: the last layer sums itself and its
 # neighbours, as every layer does); not in the paper: "neighbours": the target's own self loop
 # left out of the last layer's sum (its weight in the degrees kept), so that x_info holds what
@@ -39,7 +44,7 @@ GCN_NORMS = ("symmetric", "mean")
 # vehicle shares nothing, and its output would be a second path for the target's own encoding)
 GCN_READOUTS = ("node", "neighbours", "node_with_neighbours")
 
-__all__ = ["GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
+__all__ = ["GRAPHS", "GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
 
 
 class StarGraph(NamedTuple):
@@ -102,7 +107,7 @@ class GCN(nn.Module):
     """`layers` graph convolutions of `width`, ReLU between them (none after the last).
 
     Nodes: targets [B, F] then neighbours [N, F]. Returns the target nodes' outputs, x_info.
-    graph: "star" (the paper's) or "full" (fully connected scene graph).
+    graph: "star" (the paper's), "full" (fully connected scene graph) or "self" (no edges; see GRAPHS).
     norm: the star graph's propagation, "symmetric" (the paper's) or "mean" (see the module
     docstring); the fully connected graph's is a mean either way.
     readout: the star graph's last layer at the targets, "node" (the paper's) or "neighbours"
@@ -127,7 +132,9 @@ class GCN(nn.Module):
             target_enc = target_enc + emb(jnp.full((b,), N_CELLS, jnp.int32))
             nbr_enc = nbr_enc + emb(nbr_cell)
         h = jnp.concatenate([target_enc, nbr_enc, jnp.zeros((1, target_enc.shape[1]), target_enc.dtype)])
-        if self.graph == "star":
+        if self.graph == "self":  # Â = I, D = I: the targets' rows alone
+            h, prop = target_enc, lambda hw, last=False: hw
+        elif self.graph == "star":
             g = star_graph(sample_mask, nbr_scene, nbr_mask)
             prop = lambda hw, last=False: gcn_propagate(g, hw, self.norm, last and self.readout == "neighbours")
         elif self.graph == "full":
@@ -135,7 +142,7 @@ class GCN(nn.Module):
             node_mask = jnp.concatenate([sample_mask, nbr_mask, jnp.array([False])])
             prop = lambda hw, last=False: fully_connected_propagate(hw, node_scene, node_mask, b)
         else:
-            raise ValueError(f"unknown graph {self.graph!r}; valid: 'star', 'full'")
+            raise ValueError(f"unknown graph {self.graph!r}; valid: {', '.join(GRAPHS)}")
         for i in range(self.layers):
             h = prop(nn.Dense(self.width, use_bias=False, name=f"w{i}")(h), last=i == self.layers - 1)
             if i < self.layers - 1:

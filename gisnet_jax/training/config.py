@@ -16,7 +16,7 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
 from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, GCN_TARGET_ENCODERS, HEADS, MANEUVER_BRANCHES,
                                      NBR_ENCODERS, NBR_FUSE_INITS, OUTPUT_KINDS, SOCIAL_KINDS)
-from gisnet_jax.models.graph import GCN_NORMS, GCN_READOUTS
+from gisnet_jax.models.graph import GCN_NORMS, GCN_READOUTS, GRAPHS
 from gisnet_jax.models.social import SOCIAL_NORMS
 
 __all__ = ["TrainConfig", "SCHEDULES", "VAL_AVERAGES", "build_model", "train_config_from_dict", "add_flags",
@@ -233,7 +233,8 @@ ABLATION_FLAGS = (
                                                                      "node_with_neighbours (the paper's, zero for "
                                                                      "a target without neighbours); the last two "
                                                                      "not in the paper")),
-    ("--graph", "graph", dict(choices=["star", "full"], help="scene graph: star (paper) or fully connected")),
+    ("--graph", "graph", dict(choices=GRAPHS, help="scene graph: star (paper), fully connected, or self (no "
+                                                   "edges: x_info from the target's encoding alone, a control)")),
     ("--decoder", "decoder", dict(choices=["repeat", "autoregressive"], help="decoder input")),
     ("--dropout", "dropout", dict(type=float, help="dropout rate on the fused encoding (default 0.1)")),
     ("--fuse-norm", "fuse_norm", dict(choices=FUSE_NORMS,
