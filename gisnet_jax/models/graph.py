@@ -13,7 +13,7 @@ and its neighbours, so a target's output stays in one range however many vehicle
 (with the symmetric form the neighbours' share grows as sqrt(n) with n neighbours).
 `star_graph` builds the paper's target-neighbour star; `fully_connected_propagate` gives the
 ablation with every vehicle of a scene joined to every other, in closed form (A + I is all
-ones, so the layer is a per-scene mean of HW).
+ones, so the layer is a per-scene mean of HW); `graph="self"` drops every edge (a control).
 """
 
 from __future__ import annotations
@@ -44,7 +44,8 @@ GRAPHS = ("star", "full", "self")
 # vehicle shares nothing, and its output would be a second path for the target's own encoding)
 GCN_READOUTS = ("node", "neighbours", "node_with_neighbours")
 
-__all__ = ["GRAPHS", "GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate", "fully_connected_propagate", "GCN"]
+__all__ = ["GRAPHS", "GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate",
+           "fully_connected_propagate", "GCN"]
 
 
 class StarGraph(NamedTuple):
@@ -110,8 +111,8 @@ class GCN(nn.Module):
     graph: "star" (the paper's), "full" (fully connected scene graph) or "self" (no edges; see GRAPHS).
     norm: the star graph's propagation, "symmetric" (the paper's) or "mean" (see the module
     docstring); the fully connected graph's is a mean either way.
-    readout: the star graph's last layer at the targets, "node" (the paper's) or "neighbours"
-    (see GCN_READOUTS).
+    readout: the star graph's output at the targets, "node" (the paper's), "neighbours" or
+    "node_with_neighbours" (see GCN_READOUTS).
     """
 
     layers: int = 2
