@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, iterate_batches
-from gisnet_jax.data.protocol import Prepared
+from gisnet_jax.data.protocol import N_CELLS, Prepared
 from gisnet_jax.models.gisnet import N_LAT, N_LON, maneuver_classes
 from gisnet_jax.models.social import GRID_ROWS
 
@@ -88,9 +88,10 @@ def context_groups(batch) -> jax.Array:
     b = batch.hist.shape[0]
     scene = jnp.where(batch.nbr_mask, batch.nbr_scene, b)
     per_scene = lambda x: jax.ops.segment_sum(x.astype(jnp.int32), scene, num_segments=b + 1)[:b]
-    n = per_scene(batch.nbr_mask)
+    in_grid = batch.nbr_mask & (batch.nbr_cell < N_CELLS)  # not the vehicles ahead of it (AHEAD_CELL)
+    n = per_scene(in_grid)
     # cell = 13 * column + row; column 1 is the target's lane, rows above the middle lie ahead
-    ahead = batch.nbr_mask & (batch.nbr_cell // GRID_ROWS == 1) & (batch.nbr_cell % GRID_ROWS > GRID_ROWS // 2)
+    ahead = in_grid & (batch.nbr_cell // GRID_ROWS == 1) & (batch.nbr_cell % GRID_ROWS > GRID_ROWS // 2)
     lead = per_scene(ahead) > 0
     # history points are 0.2 s apart and the last one is at t, so 5 points span the last second
     speed = (batch.hist[:, -1, 1] - batch.hist[:, -6, 1]) * FT_TO_M

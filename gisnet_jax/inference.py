@@ -8,7 +8,10 @@
 Inputs follow the protocol's frame: feet, relative to the target's position at t (the last
 history point is (0, 0)), x lateral (positive to the right, towards higher lane ids), y
 longitudinal; 16 points at 5 Hz. Neighbours come with their grid cell 0..38
-(13 * column + row; columns left, own, right lane; rows of 15 ft from -90 ft).
+(13 * column + row; columns left, own, right lane; rows of 15 ft from -90 ft). A model
+trained with `--graph-ahead FT` also takes vehicles from 90 up to FT ft ahead, in the target's
+lane or the two beside it, with cell 39 (`AHEAD_CELL`): its graph branch sees them, its grid
+does not.
 
 Batches are padded up to fixed buckets of scenes and neighbour slots, so a new batch size
 compiles only when it opens a new bucket.
@@ -26,7 +29,7 @@ import numpy as np
 
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.errors import GisnetError
-from gisnet_jax.data.protocol import N_CELLS, T_FUT, T_HIST
+from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, REACH_FT, T_FUT, T_HIST
 from gisnet_jax.evaluate import FT_TO_M
 
 __all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems"]
@@ -80,8 +83,9 @@ def inference_compiler_options() -> dict:
 class Predictor:
     """Wraps a model and its variables; `predict` runs a jitted function on the CPU."""
 
-    def __init__(self, model, variables, model_config=None):
-        self.model, self.model_config = model, model_config
+    def __init__(self, model, variables, model_config=None, graph_ahead_ft: float | None = None):
+        """`graph_ahead_ft`: the run's --graph-ahead (None: neighbours in the grid's cells only)."""
+        self.model, self.model_config, self.graph_ahead_ft = model, model_config, graph_ahead_ft
         self.device = jax.devices("cpu")[0]
         self.variables = jax.device_put(variables, self.device)
         self._fn = jax.jit(functools.partial(_apply, model), **inference_compiler_options())
@@ -111,19 +115,23 @@ class Predictor:
             if nbr_cell.shape != (n,) or nbr_cell.dtype.kind not in "iu":
                 raise PredictorInputError(f"nbr_cell: shape {nbr_cell.shape} dtype {nbr_cell.dtype}, expected [{n}] "
                                           "integers")
-            if nbr_cell.min() < 0 or nbr_cell.max() >= N_CELLS:
+            top = AHEAD_CELL if self.graph_ahead_ft is not None else N_CELLS - 1
+            if nbr_cell.min() < 0 or nbr_cell.max() > top:
+                ahead = (f" ({AHEAD_CELL}: ahead of the grid)" if self.graph_ahead_ft is not None
+                         else f"; {AHEAD_CELL} (ahead of the grid) only for a model trained with --graph-ahead")
                 raise PredictorInputError(f"nbr_cell: values {nbr_cell.min()}..{nbr_cell.max()}, expected "
-                                          f"0..{N_CELLS - 1}")
+                                          f"0..{top}{ahead}")
             nbr_scene = np.zeros(n, np.int64) if nbr_scene is None else np.asarray(nbr_scene)
             if nbr_scene.shape != (n,) or nbr_scene.dtype.kind not in "iu" or nbr_scene.min() < 0 \
                     or nbr_scene.max() >= len(hist):
                 raise PredictorInputError(f"nbr_scene: expected [{n}] integers in 0..{len(hist) - 1}")
-            key = nbr_scene.astype(np.int64) * N_CELLS + nbr_cell
-            if len(np.unique(key)) != n:
+            grid = nbr_cell < N_CELLS  # a cell of the grid holds one vehicle; ahead of it, any number
+            key = nbr_scene[grid].astype(np.int64) * N_CELLS + nbr_cell[grid]
+            if len(np.unique(key)) != len(key):
                 raise PredictorInputError("nbr_cell: two neighbours of one scene in the same cell")
             nbr = (nbr_hist, nbr_cell.astype(np.int32), nbr_scene.astype(np.int32))
         if check:
-            problems = frame_problems(hist, *nbr)
+            problems = frame_problems(hist, *nbr, graph_ahead_ft=self.graph_ahead_ft)
             if problems:
                 raise PredictorInputError("; ".join(problems) + " (inputs are feet, or metres with units='m', "
                                           "relative to the target at t, x lateral, y along the road, oldest point "
@@ -206,7 +214,7 @@ MIN_SIDE_LANE_FT = 5.0  # centres closer than about a car's width to the side ..
 MIN_GAP_FT = 15.0  # ... and about a car's length along the road: two cars in one place
 
 
-def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
+def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene, graph_ahead_ft: float | None = None) -> list[str]:
     """What looks wrong with inputs in feet (vectorised over scenes and neighbours).
 
     Checked: the history ends at (0, 0); no absurd speed; not more sideways motion than a
@@ -214,6 +222,7 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
     grid's 90 ft, in the row and on the side that their cell says, and no side-lane neighbour
     overlapping the target (metres given as feet put side lanes about 3.7 "ft" away). None of
     these fired on 20,000 samples each of the synthetic default and the real US-101 slice.
+    Vehicles ahead of the grid (cell AHEAD_CELL) must lie from 90 up to `graph_ahead_ft` ahead.
     """
     out = []
     scenes = lambda m: ", ".join(map(str, np.flatnonzero(m)[:5]))
@@ -237,11 +246,19 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
     if len(nbr_hist):
         x, y = nbr_hist[:, -1, 0], nbr_hist[:, -1, 1]
         col, row = nbr_cell // 13, nbr_cell % 13
-        far = np.abs(y) >= 90.0 + 1.0
+        beyond = nbr_cell == AHEAD_CELL
+        if np.any(beyond):
+            reach = REACH_FT if graph_ahead_ft is None else graph_ahead_ft
+            off = beyond & ((y < REACH_FT - 1.0) | (y >= reach + 1.0))
+            if np.any(off):
+                i = np.flatnonzero(off)[0]
+                out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {AHEAD_CELL} holds vehicles "
+                           f"from {REACH_FT:g} up to {reach:g} ft ahead")
+        far = ~beyond & (np.abs(y) >= 90.0 + 1.0)
         if np.any(far):
-            out.append(f"nbr_hist: neighbour(s) {scenes(far)} lie {np.abs(y).max():.0f} ft ahead or behind at t; "
+            out.append(f"nbr_hist: neighbour(s) {scenes(far)} lie {np.abs(y[far]).max():.0f} ft ahead or behind at t; "
                        "grid neighbours are within 90 ft")
-        off_row = ~far & (np.abs(y - (row * 15.0 - 90.0)) > 7.5 + 1.0)
+        off_row = ~far & ~beyond & (np.abs(y - (row * 15.0 - 90.0)) > 7.5 + 1.0)
         if np.any(off_row):
             i = np.flatnonzero(off_row)[0]
             out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {nbr_cell[i]} is row "
@@ -253,7 +270,7 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene) -> list[str]:
                        f"the {'left' if col[i] == 0 else 'right'} lane (x grows to the right)")
         # Metres read as feet shrink every offset 3.3 times. Real data hold side-lane vehicles
         # a few feet to the side only when they are far enough ahead or behind to pass.
-        side = col != 1
+        side = (col == 0) | (col == 2)
         overlap = side & (np.abs(x) < MIN_SIDE_LANE_FT) & (np.abs(y) < MIN_GAP_FT)
         if np.any(overlap):
             i = np.flatnonzero(overlap)[0]
@@ -285,4 +302,4 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
     if is_trainable(mcfg):
         state = open_checkpoint(path, state)
-    return Predictor(model, eval_variables(state), mcfg)
+    return Predictor(model, eval_variables(state), mcfg, tconf.graph_ahead_ft)

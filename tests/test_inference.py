@@ -109,3 +109,25 @@ def test_the_predictor_compiles_with_its_xla_options_and_computes_the_same(predi
     assert "ynn" not in predictor._fn.lower(*args).compile().as_text()
     got = predictor.predict(b.hist, b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n], check=False)
     np.testing.assert_allclose(got, np.asarray(plain(*args))[:8], rtol=1e-5, atol=1e-4)
+
+
+def test_vehicles_ahead_of_the_grid_only_for_a_model_trained_with_them(predictor, prepared):
+    """Cell 39 (AHEAD_CELL): refused by a grid-only model; taken by one trained with
+    --graph-ahead, any number of them, from 90 ft up to its reach ahead."""
+    hist, nbr, cell = scene()
+    mcfg = model_config("gisnet", nbr_fuse_init="lecun")  # x_info in the output from the start
+    model = create_model(mcfg)
+    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
+                           small_batch(prepared[0], 8), train=False)
+    far = np.concatenate([nbr, nbr + [-12.0, 100.0], nbr + [-12.0, 140.0]])  # 130, 170 ft ahead in the own lane
+    cells = np.r_[cell, 39, 39]
+    with pytest.raises(PredictorInputError, match="only for a model trained with --graph-ahead"):
+        predictor.predict_scene(hist, far, cells)
+    ahead = Predictor(model, variables, mcfg, graph_ahead_ft=200.0)
+    out = ahead.predict_scene(hist, far, cells)
+    assert out.shape == (25, 2) and np.all(np.isfinite(out))
+    assert not np.allclose(out, ahead.predict_scene(hist, nbr, cell), atol=1e-6)  # the graph sees them
+    with pytest.raises(PredictorInputError, match="cell 39 holds vehicles from 90 up to 200 ft ahead"):
+        ahead.predict_scene(hist, far + [0.0, 60.0], cells)
+    with pytest.raises(PredictorInputError, match="values 34..40, expected 0..39"):
+        ahead.predict_scene(hist, far, np.r_[cell, 39, 40])

@@ -473,3 +473,64 @@ def test_the_occupancy_social_conv_averages_each_window_over_its_vehicles():
     with pytest.raises(ValueError, match="valid: sum, occupancy"):
         model_config("cs_lstm", social_norm="mean")
     assert model_config("v_lstm", social_norm="occupancy").social_norm == "sum"  # no grid to average
+
+
+@pytest.fixture(scope="module")
+def ahead_batch(synth_dir):
+    """A batch of the protocol with --graph-ahead 200 (vehicles ahead of the grid in AHEAD_CELL),
+    and the same scenes with the grid's neighbours only."""
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+    from gisnet_jax.data.protocol import AHEAD_CELL, ProtocolOptions, build_samples
+    from gisnet_jax.data.reader import read_ngsim
+
+    prep = build_samples(read_ngsim(synth_dir)[0], ProtocolOptions(neighbours="leak_free", graph_ahead_ft=200.0))
+    counts = prep.nbr_counts()
+    ahead = np.bincount(np.repeat(np.arange(prep.n_samples), counts)[prep.nbr_cell == AHEAD_CELL],
+                        minlength=prep.n_samples)
+    idx = np.flatnonzero((ahead > 0) & (counts > ahead) & (prep.s_split == 0))[::97][:8]
+    b = make_batch(prep, idx, BatchSpec(8, int(counts[idx].sum()) + 3))
+    grid = b.nbr_cell < AHEAD_CELL
+    order = np.r_[np.flatnonzero(grid), np.flatnonzero(~grid)]  # the grid's first, those ahead as padding
+    hide = lambda a, v: np.where(np.broadcast_to(grid[order].reshape(-1, *[1] * (a.ndim - 1)), a[order].shape),
+                                 a[order], v)
+    b_grid = b._replace(nbr_hist=hide(b.nbr_hist, 0.0), nbr_cell=hide(b.nbr_cell, 0).astype(np.int32),
+                        nbr_scene=hide(b.nbr_scene, 8).astype(np.int32), nbr_mask=hide(b.nbr_mask, False))
+    assert (~grid & b.nbr_mask).sum() >= 8
+    return b, b_grid
+
+
+@pytest.mark.parametrize("name", ["cs_lstm", "s_lstm", "nls_lstm", "gisnet"])
+def test_vehicles_ahead_of_the_grid_reach_the_graph_branch_only(name, ahead_batch):
+    """AHEAD_CELL neighbours: no social branch sees them (its features are those of the grid's
+    neighbours alone); gisnet's x_info does."""
+    from gisnet_jax.models.social import ConvSocial, FCSocial, NonLocalAttention
+
+    b, b_grid = ahead_batch
+    model = create_model(model_config(name, nbr_fuse_init="lecun"))  # x_info enters the output at once
+    v = _vars(model, b)
+    out = lambda x, kind: jax.tree.leaves(model.apply(v, x, capture_intermediates=lambda m, _: isinstance(m, kind))[1])[0]
+    social = (ConvSocial, FCSocial, NonLocalAttention)
+    np.testing.assert_allclose(out(b, social), out(b_grid, social), rtol=1e-5, atol=1e-6)
+    if name == "gisnet":
+        assert not np.allclose(out(b, GCN), out(b_grid, GCN), atol=1e-4)
+        assert not np.allclose(model.apply(v, b), model.apply(v, b_grid), atol=1e-4)
+    else:
+        np.testing.assert_allclose(model.apply(v, b), model.apply(v, b_grid), rtol=1e-5, atol=1e-4)
+
+
+def test_vehicles_ahead_of_the_grid_keep_their_cell_and_own_draws(ahead_batch):
+    """Mirroring keeps AHEAD_CELL (it has no side); every neighbour of a scene gets its own
+    dropout and noise draw."""
+    from gisnet_jax.data.protocol import AHEAD_CELL
+    from gisnet_jax.models.gisnet import _neighbour_ids, mirror_batch
+
+    b, _ = ahead_batch
+    flip = np.ones(8, bool)
+    m = mirror_batch(b, flip)
+    ahead = b.nbr_cell == AHEAD_CELL
+    np.testing.assert_array_equal(np.asarray(m.nbr_cell)[ahead], AHEAD_CELL)
+    assert (np.asarray(m.nbr_cell)[~ahead] < AHEAD_CELL).all()
+    np.testing.assert_array_equal(np.asarray(mirror_batch(m, flip).nbr_cell), b.nbr_cell)
+    ids = np.asarray(_neighbour_ids(b))[b.nbr_mask]
+    assert len(np.unique(ids)) == b.nbr_mask.sum()
+    assert (ids % 64 < 63).all()  # + 1 (the noise's neighbour ids) stays inside the scene's 64

@@ -8,7 +8,8 @@ import pytest
 
 from conftest import SHARED_NGSIM
 from gisnet_jax.data.batching import BatchSpec, make_batch
-from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions, build_samples
+from gisnet_jax.data.cache import _key
+from gisnet_jax.data.protocol import AHEAD_CELL, NEIGHBOURS, ProtocolOptions, build_samples
 from gisnet_jax.data.reader import read_ngsim
 
 
@@ -72,15 +73,19 @@ class Reference:
             r = self.at(v, t + 2 * (j + 1))
             if r is not None:
                 fut[j], mask[j] = np.array([r.x, r.y]) - ref, True
-        grid = {}
+        grid, ahead = {}, []
+        reach = self.options.graph_ahead_ft
         for _, o in self.by_frame[t].iterrows():  # listing order: ascending vehicle id
             dy = o.y - me.y
             col = {-1: 0, 0: 1, 1: 2}.get(int(o.lane - me.lane))
-            if col is None or not abs(dy) < 90 or (col == 1 and dy == 0):
+            if col is None or (col == 1 and dy == 0):
                 continue
-            grid[13 * col + _round((dy + 90) / 15)] = int(o.vid)  # a later vehicle overwrites
-        nbrs = {}
-        for cell, nv in grid.items():
+            if abs(dy) < 90:
+                grid[13 * col + _round((dy + 90) / 15)] = int(o.vid)  # a later vehicle overwrites
+            elif reach is not None and 90 <= dy < reach:
+                ahead.append(int(o.vid))  # ahead of the grid: every vehicle
+        nbrs, nbrs_ahead = {}, {}
+        for cell, nv in [*grid.items(), *((AHEAD_CELL, nv) for nv in ahead)]:
             rule = self.options.neighbours
             if (rule == "split" and self.split[nv] != self.split[v]) or \
                     (rule == "leak_free" and self.split[nv] > self.split[v]):
@@ -88,8 +93,12 @@ class Reference:
             rows = [self.at(nv, t - 30 + 2 * i) for i in range(16)]
             if any(r is None for r in rows):
                 continue
-            nbrs[cell] = (nv, np.array([[r.x, r.y] for r in rows]) - ref)
-        return hist, fut, mask, nbrs
+            h = np.array([[r.x, r.y] for r in rows]) - ref
+            if cell == AHEAD_CELL:
+                nbrs_ahead[nv] = h
+            else:
+                nbrs[cell] = (nv, h)
+        return hist, fut, mask, nbrs, nbrs_ahead
 
 
 def _check(datasets, options, n_check, seed=0):
@@ -110,18 +119,24 @@ def _check(datasets, options, n_check, seed=0):
         assert ref.is_sample(v, t)
         assert prep.s_split[s] == ref.split[v]
         assert (int(prep.s_lat[s]), int(prep.s_lon[s])) == ref.labels(v, t)
-        hist, fut, mask, nbrs = ref.sample(v, t)
+        hist, fut, mask, nbrs, nbrs_ahead = ref.sample(v, t)
         np.testing.assert_allclose(b.hist[k], hist, atol=2e-3)
         np.testing.assert_array_equal(b.fut_mask[k], mask)
         np.testing.assert_allclose(b.fut[k][mask], fut[mask], atol=2e-3)
         sel = b.nbr_scene == k
-        got = {int(c): (int(prep.row_vid[r]), h) for c, r, h in
-               zip(b.nbr_cell[sel], prep.nbr_row[prep.nbr_ptr[s]:prep.nbr_ptr[s + 1]], b.nbr_hist[sel])}
+        listed = list(zip(b.nbr_cell[sel], prep.nbr_row[prep.nbr_ptr[s]:prep.nbr_ptr[s + 1]], b.nbr_hist[sel]))
+        got = {int(c): (int(prep.row_vid[r]), h) for c, r, h in listed if c != AHEAD_CELL}
+        got_ahead = {int(prep.row_vid[r]): h for c, r, h in listed if c == AHEAD_CELL}
         assert sorted(got) == sorted(nbrs), (ds, v, t)
         for c in nbrs:
             assert got[c][0] == nbrs[c][0]
             np.testing.assert_allclose(got[c][1], nbrs[c][1], atol=2e-3)
-        checked_nbrs += len(nbrs)
+        assert sorted(got_ahead) == sorted(nbrs_ahead), (ds, v, t)
+        for nv in nbrs_ahead:
+            np.testing.assert_allclose(got_ahead[nv], nbrs_ahead[nv], atol=2e-3)
+        cells = [int(c) for c, _, _ in listed]
+        assert cells == sorted(cells, key=lambda c: c == AHEAD_CELL)  # the grid's first, then those ahead
+        checked_nbrs += len(nbrs) + len(nbrs_ahead)
     return prep, pick, checked_nbrs
 
 
@@ -140,6 +155,32 @@ def test_samples_match_reference(synth_dir, options):
     datasets, _ = read_ngsim(synth_dir)
     prep, pick, n_nbrs = _check(datasets, options, 300)
     assert len(pick) >= 250 and n_nbrs >= 300  # the check saw real neighbours
+
+
+@pytest.mark.parametrize("rule", ["leak_free", "split"])
+def test_graph_ahead_matches_reference(synth_dir, rule):
+    """--graph-ahead: the grid's neighbours unchanged, then every vehicle 90 ft up to the reach
+    ahead in the three lanes, under the same neighbour rule and with a full history."""
+    datasets, _ = read_ngsim(synth_dir)
+    options = ProtocolOptions(neighbours=rule, graph_ahead_ft=200.0)
+    prep, pick, n_nbrs = _check(datasets, options, 300)
+    ahead = prep.nbr_cell == AHEAD_CELL
+    assert ahead.sum() > 1000 and len(pick) >= 250 and n_nbrs >= 300
+    grid_only = build_samples(datasets, ProtocolOptions(neighbours=rule))
+    np.testing.assert_array_equal(prep.s_row, grid_only.s_row)
+    np.testing.assert_array_equal(prep.nbr_row[~ahead], grid_only.nbr_row)
+    np.testing.assert_array_equal(prep.nbr_cell[~ahead], grid_only.nbr_cell)
+    dy = prep.y[prep.nbr_row[ahead]] - prep.y[prep.s_row[np.repeat(np.arange(prep.n_samples), prep.nbr_counts())[ahead]]]
+    assert dy.min() >= 90.0 and dy.max() < 200.0
+
+
+def test_graph_ahead_option_leaves_cache_keys(tmp_path):
+    """The option added later: data prepared without it keep their cache key; with it, another."""
+    sources = [{"path": "a.txt", "size": 1, "mtime": 0.0}]
+    assert ProtocolOptions().to_dict() == {"neighbours": "split", "merge_us101_lanes": True}
+    assert _key(sources, ProtocolOptions(), True) != _key(sources, ProtocolOptions(graph_ahead_ft=200.0), True)
+    with pytest.raises(ValueError, match="more than the grid's 90 ft"):
+        ProtocolOptions(graph_ahead_ft=90.0)
 
 
 def test_sample_membership_matches_reference(synth_dir):

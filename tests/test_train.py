@@ -470,3 +470,33 @@ def test_rmse_components_split_the_error_across_and_along_the_road(prepared):
     row = {"model": "cv", "split": "val", "n_test": res["n"], "rmse_m": res["rmse_m"], "rmse_m_components": comp}
     table = rmse_table_md([row], "synthetic", {})
     assert "| CV | along | " + " | ".join(f"{v:.2f}" for v in comp["along"]) + " |" in table
+
+
+def test_graph_ahead_runs_end_to_end_and_its_predictor_takes_those_vehicles(synth_dir, tmp_path):
+    """--graph-ahead: prepared, trained and scored with the vehicles ahead of the grid, and the
+    workdir's predictor takes them (cell 39, frame checks on) and gives the scored predictions."""
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+    from gisnet_jax.data.protocol import AHEAD_CELL
+    from gisnet_jax.errors import GisnetError
+    from gisnet_jax.training import load_data
+
+    with pytest.raises(GisnetError, match="more than the grid's 90 ft"):
+        tiny(synth_dir, graph_ahead_ft=60.0)
+    with pytest.raises(GisnetError, match="no cell for --gcn-cell-embed"):
+        tiny(synth_dir, graph_ahead_ft=200.0, gcn_cell_embed=True)
+    cfg = tiny(synth_dir, graph_ahead_ft=200.0, nbr_fuse_init="lecun")
+    assert cfg.protocol().graph_ahead_ft == 200.0
+    assert cfg.run_name() != tiny(synth_dir, nbr_fuse_init="lecun").run_name()
+    train_and_evaluate(cfg, tmp_path, log=lambda *a: None, progress=False)
+    prep = load_data(cfg, log=lambda *a: None)[0]
+    pred = load_predictor(tmp_path)
+    assert pred.graph_ahead_ft == 200.0
+    d = np.load(tmp_path / "predictions_test.npz")
+    counts = prep.nbr_counts()[d["sample_index"]]
+    owner = np.repeat(np.arange(prep.n_samples), prep.nbr_counts())
+    has_ahead = np.bincount(owner[prep.nbr_cell == AHEAD_CELL], minlength=prep.n_samples)[d["sample_index"]] > 0
+    rows = np.flatnonzero(has_ahead & (counts > 1))[:4]
+    b = make_batch(prep, d["sample_index"][rows], BatchSpec(4, int(counts[rows].sum())))
+    assert (b.nbr_cell == AHEAD_CELL).sum() >= 4
+    out = pred.predict(b.hist, b.nbr_hist, b.nbr_cell, b.nbr_scene)
+    np.testing.assert_allclose(out, d["pred"][rows], rtol=1e-5, atol=1e-3)

@@ -23,7 +23,7 @@ import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, epoch_order, nbr_budget, padding_fraction, plan_batches
 from gisnet_jax.io import write_atomic_text
-from gisnet_jax.data.protocol import SPLITS, Prepared, ProtocolOptions, build_samples
+from gisnet_jax.data.protocol import AHEAD_CELL, SPLITS, Prepared, ProtocolOptions, build_samples
 from gisnet_jax.data.reader import find_data_files, read_ngsim
 
 __all__ = ["FORMAT_VERSION", "prepare", "load_prepared", "source_fingerprint"]
@@ -59,7 +59,7 @@ def _summary(prep: Prepared, datasets, report, seconds: float, batch_size: int) 
     spec = BatchSpec(batch_size, nbr_budget(counts, batch_size))
     train = prep.split_indices("train")
     plan = plan_batches(counts, epoch_order(train, 0, 0, True), spec)
-    return {
+    out = {
         "rows_read": int(report.rows_read),
         "rows_dropped": {k: int(v) for k, v in sorted(report.rows_dropped.items())},
         "datasets": {str(d.id): {"location": d.location, "period": d.period, "source": Path(d.source).name,
@@ -73,6 +73,10 @@ def _summary(prep: Prepared, datasets, report, seconds: float, batch_size: int) 
         "notes": list(report.notes),
         "seconds": round(seconds, 2),
     }
+    ahead = prep.nbr_cell == AHEAD_CELL
+    if ahead.any():  # --graph-ahead: of the mean, the vehicles ahead of the grid
+        out["mean_neighbours_ahead_of_grid"] = round(float(ahead.sum()) / max(len(counts), 1), 3)
+    return out
 
 
 def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptions = ProtocolOptions(),

@@ -7,7 +7,9 @@ when a batch is made:
 * target at frame t: row ``r``; history rows ``r-30, r-28, ..., r``; future rows
   ``r+2, ..., r+50`` (the first ``n_fut`` of them exist);
 * neighbours in CSR form: ``nbr_ptr[s]:nbr_ptr[s+1]`` index ``nbr_row`` (the neighbour's
-  row at frame t) and ``nbr_cell`` (0..38, = 13 * column + row of the 13 x 3 grid).
+  row at frame t) and ``nbr_cell`` (0..38, = 13 * column + row of the 13 x 3 grid; with
+  ``ProtocolOptions.graph_ahead_ft`` also ``AHEAD_CELL`` = 39 for the vehicles ahead of the
+  grid that only the graph branch sees, listed after the grid's).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from gisnet_jax.data.reader import RawDataset
 
 __all__ = ["ProtocolOptions", "Prepared", "build_samples", "T_HIST", "T_FUT", "STEP", "GRID_ROWS", "GRID_COLS",
-           "N_CELLS", "SPLITS", "NEIGHBOURS"]
+           "N_CELLS", "AHEAD_CELL", "REACH_FT", "SPLITS", "NEIGHBOURS"]
 
 T_HIST = 16  # history points: 3 s at 5 Hz, the last one at t
 T_FUT = 25  # future points: 5 s at 5 Hz
@@ -28,6 +30,7 @@ HIST_FRAMES = (T_HIST - 1) * STEP  # 30
 FUT_FRAMES = T_FUT * STEP  # 50
 GRID_ROWS, GRID_COLS = 13, 3
 N_CELLS = GRID_ROWS * GRID_COLS
+AHEAD_CELL = N_CELLS  # the "cell" of a vehicle ahead of the grid (graph_ahead_ft): no cell of the grid
 CELL_FT = 15.0
 REACH_FT = 90.0
 SPLITS = ("train", "val", "test")
@@ -49,17 +52,29 @@ class ProtocolOptions:
         training input, and evaluated scenes are as complete as the training scenes.
     merge_us101_lanes: True (reference): US-101 lanes 6 and above (auxiliary lane, ramps)
         become lane 6. False: lane ids are kept as recorded.
+    graph_ahead_ft: None (reference): a sample's neighbours are its grid's. A distance D
+        (ft, more than the grid's 90): also every vehicle from 90 ft up to D ahead of the
+        target, in its lane and the two beside it, under the same neighbour rule and with
+        all 16 history points, in cell AHEAD_CELL. The social grid has no cell for them; the
+        graph branch sees them (the paper's graph holds the vehicles "that can be observed
+        in the current scene"). Not in CS-LSTM's protocol.
     """
 
     neighbours: str = "split"
     merge_us101_lanes: bool = True
+    graph_ahead_ft: float | None = None
 
     def __post_init__(self):
         if self.neighbours not in NEIGHBOURS:
             raise ValueError(f"unknown neighbour rule {self.neighbours!r}; valid: {', '.join(NEIGHBOURS)}")
+        if self.graph_ahead_ft is not None and not self.graph_ahead_ft > REACH_FT:
+            raise ValueError(f"graph_ahead_ft must be more than the grid's {REACH_FT:g} ft, not {self.graph_ahead_ft:g}")
 
     def to_dict(self):
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["graph_ahead_ft"] is None:  # added later: caches prepared without it keep their key
+            del d["graph_ahead_ft"]
+        return d
 
 
 @dataclasses.dataclass
@@ -167,6 +182,32 @@ def _grid_pairs(t_pos, frame, lane, y, y_search, vid, order, comp, span, lanes_k
     return tgt[o], nb[o], cell[o]
 
 
+def _ahead_pairs(t_pos, lane, y, y_search, order, comp, span, lanes_k, frame, ahead_ft):
+    """Vehicles from REACH_FT up to `ahead_ft` ahead of target rows `t_pos`, in the target's lane
+    and the two beside it: (target, neighbour), every vehicle kept."""
+    out_t, out_n = [], []
+    key_t = (frame[t_pos] * lanes_k + lane[t_pos]).astype(np.float64)
+    ys, yt = y_search[t_pos], y[t_pos]
+    for d in (-1, 0, 1):
+        base = (key_t + d) * span
+        lo = np.searchsorted(comp, base + ys + REACH_FT - 1e-3, side="left")
+        hi = np.searchsorted(comp, base + ys + ahead_ft + 1e-3, side="right")
+        cnt = hi - lo
+        tot = int(cnt.sum())
+        if tot == 0:
+            continue
+        tgt = np.repeat(np.arange(len(t_pos)), cnt)
+        nb = order[np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+        dy = y[nb] - yt[tgt]
+        ok = (dy >= REACH_FT) & (dy < ahead_ft)
+        out_t.append(tgt[ok])
+        out_n.append(nb[ok])
+    if not out_t:
+        e = np.zeros(0, np.int64)
+        return e, e
+    return np.concatenate(out_t), np.concatenate(out_n)
+
+
 def build_samples(datasets: list[RawDataset], options: ProtocolOptions = ProtocolOptions(),
                   chunk: int = 400_000) -> Prepared:
     """Applies the protocol to every dataset and concatenates the results."""
@@ -207,13 +248,19 @@ def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:
     lanes_k = int(lane.max()) + 3
     f0 = frame - frame.min()
     y0 = y - y.min()
-    span = float(np.ceil(y0.max() + 4 * REACH_FT + 10))
+    reach = max(REACH_FT, options.graph_ahead_ft or 0.0)
+    span = float(np.ceil(y0.max() + 4 * reach + 10))
     order = np.lexsort((y0, lane, f0))
     comp = (f0[order] * lanes_k + lane[order]).astype(np.float64) * span + y0[order]
     nbr_t, nbr_n, nbr_c = [], [], []
     for a in range(0, len(samples), chunk):
         sp = samples[a:a + chunk]
         tgt, nb, cell = _grid_pairs(sp, f0, lane, y, y0, vid, order, comp, span, lanes_k)
+        if options.graph_ahead_ft is not None:  # after the grid's neighbours of each target
+            at, an = _ahead_pairs(sp, lane, y, y0, order, comp, span, lanes_k, f0, options.graph_ahead_ft)
+            o = np.argsort(np.r_[tgt, at], kind="stable")
+            tgt, nb = np.r_[tgt, at][o], np.r_[nb, an][o]
+            cell = np.r_[cell, np.full(len(at), AHEAD_CELL, np.int64)][o]
         keep = nb - start[nb] >= HIST_FRAMES  # the neighbour needs all 16 history points
         if options.neighbours == "split":
             keep &= split[nb] == split[sp[tgt]]

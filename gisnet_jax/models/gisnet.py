@@ -27,6 +27,9 @@ from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSo
                                      social_grid)
 
 Array = jax.Array
+# the grid's cells; a neighbour's cell N_CELLS (the protocol's AHEAD_CELL) is a vehicle ahead
+# of the grid, which the graph branch sees and the social branches do not
+N_CELLS = GRID_ROWS * GRID_COLS
 
 __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
            "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS",
@@ -277,19 +280,21 @@ class TrajectoryModel(nn.Module):
         feats = []
         if cfg.use_traj:
             feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
+        if cfg.social != "none":  # vehicles ahead of the grid (AHEAD_CELL) are the graph's only
+            in_grid = batch.nbr_mask & (batch.nbr_cell < N_CELLS)
+            grid_cell = jnp.minimum(batch.nbr_cell, N_CELLS - 1)
         if cfg.social in ("conv", "fc"):
-            grid = social_grid(nbr_enc, batch.nbr_cell, batch.nbr_scene, batch.nbr_mask, b)
+            grid = social_grid(nbr_enc, grid_cell, batch.nbr_scene, in_grid, b)
             if cfg.social == "fc":
                 feats.append(FCSocial(name="social")(grid))
             elif cfg.social_norm == "sum":
                 feats.append(ConvSocial(name="social")(grid))
             else:
                 ones = jnp.ones((nbr_enc.shape[0], 1), nbr_enc.dtype)
-                occupied = social_grid(ones, batch.nbr_cell, batch.nbr_scene, batch.nbr_mask, b)
+                occupied = social_grid(ones, grid_cell, batch.nbr_scene, in_grid, b)
                 feats.append(ConvSocial(norm=cfg.social_norm, name="social")(grid, occupied))
         elif cfg.social == "attention":
-            feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, batch.nbr_cell, batch.nbr_scene,
-                                                          batch.nbr_mask))
+            feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, grid_cell, batch.nbr_scene, in_grid))
         if cfg.use_info:
             gcn = GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, cfg.gcn_readout,
                       name="gcn")
@@ -367,9 +372,15 @@ def neighbour_keep(rng, batch, rate: float) -> Array:
 
 def _neighbour_ids(batch) -> Array:
     """[N] 64 * the sample index of each neighbour's scene + its grid cell (< 39): an id that does
-    not depend on where the batch put the neighbour."""
-    scene = jnp.clip(batch.nbr_scene, 0, batch.sample_index.shape[0] - 1)
-    return batch.sample_index[scene] * 64 + batch.nbr_cell
+    not depend on where the batch put the neighbour. A vehicle ahead of the grid (AHEAD_CELL)
+    gets 39 + its place among its scene's neighbours (the prepared order, which a batch keeps)
+    modulo 24, so that only a scene with more than 24 of them shares draws."""
+    n_scenes = batch.sample_index.shape[0]
+    scene = jnp.clip(batch.nbr_scene, 0, n_scenes - 1)
+    slot = jnp.arange(batch.nbr_cell.shape[0])
+    first = jax.ops.segment_min(slot, batch.nbr_scene, num_segments=n_scenes + 1)[batch.nbr_scene]
+    cell = jnp.where(batch.nbr_cell < N_CELLS, batch.nbr_cell, N_CELLS + (slot - first) % (64 - N_CELLS - 1))
+    return batch.sample_index[scene] * 64 + cell
 
 
 def noisy_histories(rng, batch, sigma_ft: float):
@@ -404,7 +415,8 @@ def mirror_batch(batch, flip: Array):
     maneuver label's left and right lane changes swapped. Mirroring twice is the identity."""
     nbr_flip = jnp.concatenate([flip, jnp.zeros((1,), bool)])[jnp.clip(batch.nbr_scene, 0, flip.shape[0])]
     col, row = batch.nbr_cell // GRID_ROWS, batch.nbr_cell % GRID_ROWS
-    cell = jnp.where(nbr_flip, (GRID_COLS - 1 - col) * GRID_ROWS + row, batch.nbr_cell).astype(batch.nbr_cell.dtype)
+    cell = jnp.where(nbr_flip & (batch.nbr_cell < N_CELLS), (GRID_COLS - 1 - col) * GRID_ROWS + row,
+                     batch.nbr_cell).astype(batch.nbr_cell.dtype)  # AHEAD_CELL has no side
     lat, lon = maneuver_classes(batch.maneuver)
     mirrored = N_LAT * lon + jnp.asarray(_MIRROR_LAT)[lat]
     maneuver = jnp.where(flip, mirrored, batch.maneuver).astype(batch.maneuver.dtype)

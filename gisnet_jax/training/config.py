@@ -11,7 +11,7 @@ import dataclasses
 import hashlib
 import json
 
-from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
+from gisnet_jax.data.protocol import NEIGHBOURS, REACH_FT, ProtocolOptions
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.models.factory import ABLATION_FIELDS, legacy_fuse_norm, model_config
 from gisnet_jax.models.gisnet import (AUGMENTS, ENC_INPUTS, FUSE_NORMS, GCN_TARGET_ENCODERS, HEADS, MANEUVER_BRANCHES,
@@ -71,6 +71,10 @@ class TrainConfig:
     # (the CS-LSTM reference: the sample's own split only) or "all"
     neighbours: str = "leak_free"
     merge_us101_lanes: bool = True
+    # None: a sample's neighbours are its grid's (CS-LSTM's protocol). FT: also the vehicles
+    # from 90 up to FT ft ahead in the three lanes, which only the graph branch sees (not in
+    # the paper; see ProtocolOptions and docs/recipe.md, section 25)
+    graph_ahead_ft: float | None = None
     # optimisation
     batch_size: int = 128
     # peak rate of the schedule (None: DEFAULT_LR; see peak_lr); the paper's Adam runs at a
@@ -129,6 +133,12 @@ class TrainConfig:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
         if self.init_from is not None and self.model == "cv":
             raise GisnetError("--init-from: cv has no parameters to start from")
+        if self.graph_ahead_ft is not None:
+            if not self.graph_ahead_ft > REACH_FT:
+                raise GisnetError(f"--graph-ahead must be more than the grid's {REACH_FT:g} ft, not "
+                                  f"{self.graph_ahead_ft:g}")
+            if self.model != "cv" and model_config(self.model, **self.model_overrides()).gcn_cell_embed:
+                raise GisnetError("--graph-ahead: the vehicles ahead of the grid have no cell for --gcn-cell-embed")
 
     def peak_lr(self) -> float:
         """The learning rate that the run uses: --lr, or the default."""
@@ -144,8 +154,8 @@ class TrainConfig:
         return self.mse_steps if self.mse_steps is not None else total_steps // 2
 
     def protocol(self) -> ProtocolOptions:
-        return ProtocolOptions(neighbours=self.neighbours,
-                               merge_us101_lanes=self.merge_us101_lanes)
+        return ProtocolOptions(neighbours=self.neighbours, merge_us101_lanes=self.merge_us101_lanes,
+                               graph_ahead_ft=self.graph_ahead_ft)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -167,7 +177,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "gcn_target_encoder": None, "gcn_readout": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
+            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "gcn_target_encoder": None, "gcn_readout": None, "init_from": None, "graph_ahead_ft": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
             "val_average": "arithmetic"}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
@@ -297,6 +307,10 @@ DATA_FLAGS = (
                                    "split (the CS-LSTM reference: the sample's own split) or all")),
     ("--keep-us101-lanes", "merge_us101_lanes",
      dict(action="store_false", help="do not merge US-101 lanes >= 6 into lane 6")),
+    ("--graph-ahead", "graph_ahead_ft",
+     dict(type=float, metavar="FT", help="also give each sample the vehicles from 90 up to FT ft ahead in its "
+                                         "lane and the two beside it, which the graph branch sees and the social "
+                                         "grid has no cell for (not in the paper; default: the grid's only)")),
 )
 
 TRAIN_FLAGS = (
