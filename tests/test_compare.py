@@ -88,3 +88,42 @@ def test_compare_reads_two_sweeps_and_refuses_other_test_samples(synth_dir, tmp_
     assert len(err) == 1 and "cv-seed1: its test samples are not those of" in err[0]
     assert run_cli(main, ["--workdir", str(tmp_path / "a"), "--models", "cv", "gisnet"]) == 2
     assert "no seed has finished runs of both" in capsys.readouterr().err
+
+
+def _nearest_ahead_gap(prep, rows, lo=90.0, hi=300.0):
+    """Literal: the gap to the nearest vehicle lo up to hi ft ahead in the row's lane at its frame (0 if none)."""
+    import pandas as pd
+
+    df = pd.DataFrame({"ds": prep.row_ds, "frame": prep.row_frame, "lane": prep.row_lane, "y": prep.y})
+    groups = {k: np.sort(g.y.to_numpy()) for k, g in df.groupby(["ds", "frame", "lane"])}
+    out = np.zeros(len(rows))
+    for i, r in enumerate(rows):
+        ys = groups[(prep.row_ds[r], prep.row_frame[r], prep.row_lane[r])] - prep.y[r]
+        ahead = ys[(ys >= lo) & (ys < hi)]
+        out[i] = ahead.min() if len(ahead) else 0.0
+    return out
+
+
+def test_the_probe_finds_a_planted_dependence_on_the_traffic_ahead_and_none_in_noise(prepared):
+    """Errors made of the gap to the nearest vehicle 90-300 ft ahead (computed literally here):
+    the lane-ahead features explain them, the grid's do not; errors of pure noise: nothing does."""
+    from gisnet_jax.probe import PROBE_SETS, probe_residuals, probe_table_md
+
+    prep = prepared[0]
+    idx = prep.split_indices("test")[::3][:3000]
+    rows = prep.s_row[idx].astype(np.int64)
+    gap = _nearest_ahead_gap(prep, rows)
+    assert (gap > 0).mean() > 0.3  # the planted signal varies
+    noise = np.random.default_rng(0).normal(size=len(idx))
+    fut = np.zeros((len(idx), 25, 2), np.float32)
+    mask = np.ones((len(idx), 25), bool)
+    pred = np.zeros_like(fut)
+    pred[..., 1] = -(gap[:, None] + 0.1 * noise[:, None])  # error = truth - prediction = gap + noise
+    res = probe_residuals(prep, pred, fut, mask, idx)
+    for i in range(5):
+        assert res["r2"]["+ lane ahead"][i] > 0.9 and res["r2"]["+ side lanes ahead"][i] > 0.9
+        assert res["r2"]["grid"][i] < 0.3
+    pred[..., 1] = -noise[:, None]
+    null = probe_residuals(prep, pred, fut, mask, idx)
+    assert all(abs(null["r2"][k][i]) < 0.05 for k in PROBE_SETS for i in range(5))
+    assert "| 1 s | 3,000 |" in probe_table_md(res)

@@ -1,0 +1,52 @@
+"""What a trained run's errors along the road still owe to the traffic ahead of its grid.
+
+    python -m experiments.probe --workdir runs/ablation-synthetic/gisnet-seed0
+
+fits the run's test errors along the road at 1-5 s (its predictions_test.npz) by least squares
+on features of the traffic at t, on half of the test vehicles, and prints the share of the
+error variance explained on the other half: by the target's speed and its leader within the
+grid, then also by the vehicles 90 ft up to --reach ahead in its lane, then in the lanes beside
+it (gisnet_jax/probe.py says which features). A diagnostic, not a metric; docs/recipe.md,
+section 25.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gisnet_jax.cli import run_cli
+from gisnet_jax.errors import GisnetError
+from gisnet_jax.io import write_json
+from gisnet_jax.probe import probe_residuals, probe_table_md
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True, help="a finished training run's folder")
+    p.add_argument("--reach", type=float, default=300.0, metavar="FT",
+                   help="how far ahead the traffic beyond the grid is taken (default 300 ft)")
+    p.add_argument("--json", help="write the figures to this file")
+    a = p.parse_args(argv)
+    from gisnet_jax.training import load_data, train_config_from_dict
+
+    wd = Path(a.workdir)
+    preds, cfg_file = wd / "predictions_test.npz", wd / "config.json"
+    if not cfg_file.exists() or not preds.exists():
+        raise GisnetError(f"{wd}: not a finished run (needs config.json and predictions_test.npz)")
+    if not a.reach > 90.0:
+        raise GisnetError(f"--reach must be more than the grid's 90 ft, not {a.reach:g}")
+    config = train_config_from_dict(json.loads(cfg_file.read_text())["config"])
+    prep = load_data(config, log=lambda *x: None)[0]
+    d = np.load(preds)
+    res = probe_residuals(prep, d["pred"], d["fut"], d["mask"], d["sample_index"], reach_ft=a.reach)
+    print(probe_table_md(res, f"{wd}: {config.model}"), end="")
+    if a.json:
+        write_json(a.json, res)
+        print(f"wrote {a.json}")
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
