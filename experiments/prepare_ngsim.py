@@ -13,7 +13,8 @@ import sys
 
 from gisnet_jax.cli import run_cli
 from gisnet_jax.data.cache import prepare
-from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
+from gisnet_jax.data.protocol import NEIGHBOURS, REACH_FT, ProtocolOptions
+from gisnet_jax.errors import GisnetError
 from gisnet_jax.training.config import TrainConfig
 
 
@@ -25,12 +26,18 @@ def add_protocol_flags(p: argparse.ArgumentParser) -> None:
                         "training)")
     p.add_argument("--keep-us101-lanes", action="store_true",
                    help="keep US-101 lane ids >= 6 apart (the reference merges them into lane 6)")
+    p.add_argument("--graph-ahead", type=float, metavar="FT",
+                   help="also the vehicles from 90 up to FT ft ahead in the three lanes, for the graph branch "
+                        "(not in the paper; default: the grid's only)")
     p.add_argument("--strict", action="store_true",
                    help="treat anomalies (duplicate rows, repeated vehicle-frame keys, track gaps) as errors")
 
 
 def protocol_options(a) -> ProtocolOptions:
-    return ProtocolOptions(neighbours=a.neighbours, merge_us101_lanes=not a.keep_us101_lanes)
+    if a.graph_ahead is not None and not a.graph_ahead > REACH_FT:
+        raise GisnetError(f"--graph-ahead must be more than the grid's {REACH_FT:g} ft, not {a.graph_ahead:g}")
+    return ProtocolOptions(neighbours=a.neighbours, merge_us101_lanes=not a.keep_us101_lanes,
+                           graph_ahead_ft=a.graph_ahead)
 
 
 def main(argv=None):
