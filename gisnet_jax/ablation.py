@@ -18,10 +18,10 @@ __all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
 # The paper's training as first implemented: plain Adam at a constant rate, the raw
 # parameters evaluated, positions as summed displacements (no constant-velocity residual),
 # every future step alike in the loss, positions alone into the encoder, one encoder shared
-# by the target and its neighbours.
+# by the target and its neighbours, the graph of the grid's vehicles alone.
 PAPER_RECIPE = {"lr": 1e-3, "schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement",
                 "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum",
-                "nbr_encoder": "shared"}
+                "nbr_encoder": "shared", "graph_ahead_ft": 0.0}
 
 # name -> (model, switches: ablation switches and training options)
 VARIANTS = {
@@ -38,6 +38,7 @@ VARIANTS = {
     "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
     "gisnet-self_graph": ("gisnet", {"graph": "self"}),  # x_info's layers without the sharing
+    "gisnet-grid_graph": ("gisnet", {"graph_ahead_ft": 0.0}),  # the paper's graph: the grid's vehicles only
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
     "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
     # probabilistic output: a bivariate normal per step (MSE, then NLL)

@@ -1,7 +1,7 @@
 """A jitted CPU predictor for trained models.
 
     from gisnet_jax.inference import load_predictor
-    predictor = load_predictor("runs/gisnet-9723a028")
+    predictor = load_predictor("runs/gisnet-99c15334")
     future = predictor.predict_scene(hist, nbr_hist, nbr_cell)    # [25, 2] feet
     future_m = predictor.predict_scene(hist_m, nbr_m, nbr_cell, units="m")  # metres in, metres out
 
@@ -302,4 +302,4 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
     if is_trainable(mcfg):
         state = open_checkpoint(path, state)
-    return Predictor(model, eval_variables(state), mcfg, tconf.graph_ahead_ft)
+    return Predictor(model, eval_variables(state), mcfg, tconf.graph_ahead())

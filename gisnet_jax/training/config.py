@@ -30,6 +30,9 @@ VAL_AVERAGES = ("geometric", "arithmetic")
 # Gaussian head saved without a rate of their own before its default rose ran at
 # LEGACY_GAUSSIAN_LR; workdir.check_workdir_config knows it, so they are not resumed at another.
 DEFAULT_LR, LEGACY_GAUSSIAN_LR = 4e-3, 1e-3
+# how far ahead of the grid (ft) the graph of a model with x_info reaches by default (docs/recipe.md,
+# section 25); 0 gives the paper's graph of the grid's vehicles
+DEFAULT_GRAPH_AHEAD_FT = 200.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,10 +74,11 @@ class TrainConfig:
     # (the CS-LSTM reference: the sample's own split only) or "all"
     neighbours: str = "leak_free"
     merge_us101_lanes: bool = True
-    # None: a sample's neighbours are its grid's (CS-LSTM's protocol). FT: also the vehicles
-    # from 90 up to FT ft ahead in the three lanes, which only the graph branch sees (not in
-    # the paper; see ProtocolOptions and docs/recipe.md, section 25)
-    graph_ahead_ft: float | None = None
+    # for a model with the graph branch (x_info): its graph also holds the vehicles from 90 up
+    # to this many ft ahead in the three lanes, which the grid has no cell for (see
+    # ProtocolOptions; not in the paper's grid, docs/recipe.md, section 25). 0 (or None): the
+    # grid's vehicles only, as in the paper. Models without x_info never get them
+    graph_ahead_ft: float | None = DEFAULT_GRAPH_AHEAD_FT
     # optimisation
     batch_size: int = 128
     # peak rate of the schedule (None: DEFAULT_LR; see peak_lr); the paper's Adam runs at a
@@ -133,12 +137,23 @@ class TrainConfig:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
         if self.init_from is not None and self.model == "cv":
             raise GisnetError("--init-from: cv has no parameters to start from")
-        if self.graph_ahead_ft is not None:
-            if not self.graph_ahead_ft > REACH_FT:
-                raise GisnetError(f"--graph-ahead must be more than the grid's {REACH_FT:g} ft, not "
-                                  f"{self.graph_ahead_ft:g}")
-            if self.model != "cv" and model_config(self.model, **self.model_overrides()).gcn_cell_embed:
-                raise GisnetError("--graph-ahead: the vehicles ahead of the grid have no cell for --gcn-cell-embed")
+        if self.graph_ahead_ft and not self.graph_ahead_ft > REACH_FT:
+            raise GisnetError(f"--graph-ahead must be 0 (the grid's vehicles only) or more than the grid's "
+                              f"{REACH_FT:g} ft, not {self.graph_ahead_ft:g}")
+        if self.graph_ahead() is not None and self.model_overrides().get("gcn_cell_embed"):
+            raise GisnetError("--graph-ahead: the vehicles ahead of the grid have no cell for --gcn-cell-embed; "
+                              "give --graph-ahead 0 with it")
+
+    def graph_ahead(self) -> float | None:
+        """How far ahead (ft) the run's graph reaches beyond the grid: graph_ahead_ft for a model
+        with x_info, None (the grid only) for a model without it or for 0."""
+        if not self.graph_ahead_ft or self.model == "cv":
+            return None
+        try:
+            use_info = model_config(self.model, **self.model_overrides()).use_info
+        except ValueError as e:  # an unknown model or switch: one line, not a traceback
+            raise GisnetError(str(e)) from None
+        return float(self.graph_ahead_ft) if use_info else None
 
     def peak_lr(self) -> float:
         """The learning rate that the run uses: --lr, or the default."""
@@ -155,7 +170,7 @@ class TrainConfig:
 
     def protocol(self) -> ProtocolOptions:
         return ProtocolOptions(neighbours=self.neighbours, merge_us101_lanes=self.merge_us101_lanes,
-                               graph_ahead_ft=self.graph_ahead_ft)
+                               graph_ahead_ft=self.graph_ahead())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -167,6 +182,9 @@ class TrainConfig:
         opts = {k: v for k, v in self.to_dict().items()
                 if k not in ("max_steps", "epochs") and not (k in _NEUTRAL and v == _NEUTRAL[k])}
         opts["lr"] = self.peak_lr()  # the same run whether the rate is given or the default
+        opts.pop("graph_ahead_ft", None)  # what counts is the reach the model gets; none: the name it had
+        if self.graph_ahead() is not None:
+            opts["graph_ahead_ft"] = self.graph_ahead()
         resolved = model_config(self.model, **self.model_overrides())
         for k, before in _MODEL_DEFAULT_WAS.items():
             if opts.get(k) is None and getattr(resolved, k) != before:
@@ -177,7 +195,7 @@ class TrainConfig:
 # options added later that leave a run's name as it was at their default
 _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": None, "nbr_dropout": None, "gcn_cell_embed": None,
             "augment": None, "nbr_fuse_init": None, "maneuver_branches": None, "nbr_encoder": None,
-            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "gcn_target_encoder": None, "gcn_readout": None, "init_from": None, "graph_ahead_ft": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
+            "hist_noise_ft": None, "social_norm": None, "gcn_norm": None, "gcn_target_encoder": None, "gcn_readout": None, "init_from": None, "step_weight_power": 0.0, "maneuver_weight": 1.0, "nll_beta": 0.0,
             "val_average": "arithmetic"}
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
@@ -196,7 +214,7 @@ def build_model(config: TrainConfig):
 # Options added after the first workdirs were written, with the value that a run without
 # them had (so that an old workdir still resumes and rescores as it was trained).
 LEGACY_TRAIN_FIELDS = {"schedule": "constant", "warmup_steps": 0, "lr_end_frac": 0.01, "weight_decay": 0.0,
-                       "ema": 0.0, "step_weight_power": 0.0}
+                       "ema": 0.0, "step_weight_power": 0.0, "graph_ahead_ft": 0.0}
 
 
 def train_config_from_dict(d: dict) -> TrainConfig:
@@ -308,9 +326,10 @@ DATA_FLAGS = (
     ("--keep-us101-lanes", "merge_us101_lanes",
      dict(action="store_false", help="do not merge US-101 lanes >= 6 into lane 6")),
     ("--graph-ahead", "graph_ahead_ft",
-     dict(type=float, metavar="FT", help="also give each sample the vehicles from 90 up to FT ft ahead in its "
-                                         "lane and the two beside it, which the graph branch sees and the social "
-                                         "grid has no cell for (not in the paper; default: the grid's only)")),
+     dict(type=float, metavar="FT", help="a model with the graph branch also gets the vehicles from 90 up to FT "
+                                         "ft ahead in the target's lane and the two beside it, which its graph "
+                                         "sees and the social grid has no cell for (not in the paper); 0: the "
+                                         "grid's vehicles only, as in the paper")),
 )
 
 TRAIN_FLAGS = (

@@ -80,6 +80,8 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
     # what counts is the rate: one given there that is the default now (or back) is the same run
     rates = _saved_peak_lr(saved, old_cfg), config.peak_lr()
     diff = sorted([k for k in diff if k != "lr"] + (["lr"] if rates[0] != rates[1] else []))
+    if old_cfg.graph_ahead() == config.graph_ahead():  # the reach the model gets, not how it was asked for
+        diff = [k for k in diff if k != "graph_ahead_ft"]
     # a switch left at the model's default there and given now with the value that default had
     # is the same run (the way to resume it once the default has changed), and so is a switch
     # given there that the model's default now is: what counts is the model they resolve to
