@@ -19,7 +19,8 @@ from gisnet_jax.evaluate import HORIZONS_S, evaluate_split, make_eval_step
 from gisnet_jax.io import write_atomic_text, write_json
 from gisnet_jax.models.factory import ABLATION_FIELDS, config_from_dict, create_model, is_trainable
 from gisnet_jax.training.checkpoints import CheckpointStore
-from gisnet_jax.training.config import LEGACY_GAUSSIAN_LR, TrainConfig, build_model, train_config_from_dict
+from gisnet_jax.training.config import (FLAG_GROUPS, LEGACY_GAUSSIAN_LR, TrainConfig, build_model,
+                                       train_config_from_dict)
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.step import eval_variables, init_state, make_optimizer
 
@@ -101,10 +102,15 @@ def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
                                       "--workdir, or pass those options explicitly to resume")
     if diff:
         shown = lambda k, i: f"{rates[i]:g}" if k == "lr" else repr((old, new)[i].get(k))
-        desc = "; ".join(f"--{k.replace('_', '-')}: {shown(k, 0)} there, {shown(k, 1)} now" for k in diff)
+        desc = "; ".join(f"{_FLAGS.get(k, '--' + k.replace('_', '-'))}: {shown(k, 0)} there, {shown(k, 1)} now"
+                         for k in diff)
         raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
                                   "or the same options to resume (a larger --max-steps or --epochs extends it)")
     return "extend" if extend else "resume"
+
+
+# the command-line flag of each TrainConfig field (--hist-noise for hist_noise_ft, ...)
+_FLAGS = {field: flag for rows in FLAG_GROUPS.values() for flag, field, _ in rows}
 
 
 def _as_json(mcfg) -> dict:
