@@ -61,13 +61,21 @@ def test_cache_reuse_rebuild_and_atomicity(synth_dir, tmp_path, monkeypatch):
     _, m2 = prepare(synth_dir, out, log=logs.append)
     assert "reusing" in logs[-1] and m2["key"] == m1["key"]
     _, m3 = prepare(synth_dir, out, ProtocolOptions(neighbours="all"), log=logs.append)
-    assert m3["key"] != m1["key"] and "rebuilding" in logs[-2]
+    assert m3["key"] != m1["key"] and "preparing" in logs[-2]
+    # the first options' folder stays: going back to them reuses it, and the arrays are those
+    prep1b, m1b = prepare(synth_dir, out, log=logs.append)
+    assert "reusing" in logs[-1] and m1b["key"] == m1["key"] and len(list(out.glob("data-*"))) == 2
+    assert json.loads((out / "manifest.json").read_text())["key"] == m1["key"]
+    np.testing.assert_array_equal(prep1b.nbr_row, prep1.nbr_row)
+    _, m3b = prepare(synth_dir, out, ProtocolOptions(neighbours="all"), log=logs.append)
+    assert "reusing" in logs[-1] and m3b["key"] == m3["key"]
     # an input that changes invalidates the cache
     f = sorted(synth_dir.iterdir())[0]
     st = f.stat()
     os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     _, m4 = prepare(synth_dir, out, ProtocolOptions(neighbours="all"), log=logs.append)
     assert m4["key"] != m3["key"]
+    assert [p.name for p in out.glob("data-*")] == [m4["data"]]  # the old sources' folders are gone
     # an interrupted write leaves the previous cache trusted and nothing half-written
     real_save = np.save
     calls = {"n": 0}

@@ -2,12 +2,17 @@
 
 Layout of a cache folder::
 
-    manifest.json        format version, source files (path, size, mtime), options, summary
-    data-<key>/*.npy     the arrays of `Prepared`
-    summary.json         the summary printed by prepare_ngsim
+    manifest.json               the manifest of the data prepared or reused last
+    data-<key>/*.npy            the arrays of `Prepared`, one folder per set of options
+    data-<key>/manifest.json    its manifest: format version, source files (path, size, mtime),
+                                options, summary
+    summary.json                the summary printed by prepare_ngsim
 
-The manifest is written last (temporary name, then rename) and names the data folder it
-trusts, so an interrupted run never leaves a cache that a later run would use.
+A data folder is written under a temporary name with its manifest and renamed when complete,
+and the top manifest is written last (temporary name, then rename), so an interrupted run never
+leaves a cache that a later run would use. The folders of other options on the same sources
+stay (a sweep of `gisnet`, whose graph reaches ahead of the grid, and `cs_lstm`, which gets the
+grid's vehicles alone, prepares each once); those of other sources are removed.
 """
 
 from __future__ import annotations
@@ -100,7 +105,12 @@ def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptio
                 return load_prepared(cache_dir)
         except (json.JSONDecodeError, KeyError, OSError):
             pass  # unreadable manifest: rebuild
-        log(f"inputs or options changed: rebuilding {cache_dir}")
+        kept = _folder_manifest(cache_dir / f"data-{key}")
+        if kept is not None and kept.get("key") == key:  # prepared before with these options
+            write_atomic_text(mpath, json.dumps(kept, indent=2))
+            log(f"reusing prepared data in {cache_dir} (data-{key}: sources and options unchanged)")
+            return load_prepared(cache_dir)
+        log(f"inputs or options changed: preparing {cache_dir}")
     datasets, report = read_ngsim(data_path, strict=strict)
     log(f"read {report.rows_read:,} rows from {len(report.files)} file(s) in {time.perf_counter() - t0:.1f} s")
     prep = build_samples(datasets, options)
@@ -110,21 +120,31 @@ def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptio
     final = cache_dir / f"data-{key}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    manifest = {"format_version": FORMAT_VERSION, "key": key, "data": final.name, "sources": sources,
+                "options": options.to_dict(), "strict": strict, "summary": summary,
+                "datasets": summary["datasets"]}
     try:
         for k in Prepared.ARRAYS:
             np.save(tmp / f"{k}.npy", np.ascontiguousarray(getattr(prep, k)))
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    summary["seconds"] = round(time.perf_counter() - t0, 2)
-    manifest = {"format_version": FORMAT_VERSION, "key": key, "data": final.name, "sources": sources,
-                "options": options.to_dict(), "strict": strict, "summary": summary,
-                "datasets": summary["datasets"]}
     write_atomic_text(mpath, json.dumps(manifest, indent=2))
     write_atomic_text(cache_dir / "summary.json", json.dumps(summary, indent=2))
-    for old in cache_dir.glob("data-*"):
-        if old.name != final.name:
+    for old in cache_dir.glob("data-*"):  # other options on these sources stay; other sources go
+        other = _folder_manifest(old)
+        if old.name != final.name and (other is None or other.get("sources") != sources):
             shutil.rmtree(old, ignore_errors=True)
     return load_prepared(cache_dir)
+
+
+def _folder_manifest(folder: Path) -> dict | None:
+    """The manifest inside a data folder, or None (absent, unreadable, or written before there was one)."""
+    try:
+        return json.loads((folder / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return None

@@ -137,6 +137,18 @@ def _labels(vid, lane, y, start, end):
     return lat, lon
 
 
+def _lane_window(t_pos, frame, lane, y_search, order, comp, span, lanes_k, d, lo_ft, hi_ft):
+    """(target, row) of every row in lane + d at each target's frame whose y lies within
+    [lo_ft, hi_ft] of the target's, give or take a thousandth of a foot (callers cut exactly)."""
+    base = ((frame[t_pos] * lanes_k + lane[t_pos]).astype(np.float64) + d) * span + y_search[t_pos]
+    lo = np.searchsorted(comp, base + lo_ft - 1e-3, side="left")
+    hi = np.searchsorted(comp, base + hi_ft + 1e-3, side="right")
+    cnt = hi - lo
+    tot = int(cnt.sum())
+    tgt = np.repeat(np.arange(len(t_pos)), cnt)
+    return tgt, order[np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+
+
 def _grid_pairs(t_pos, frame, lane, y, y_search, vid, order, comp, span, lanes_k):
     """Neighbours of target rows `t_pos` (indices into the dataset arrays).
 
@@ -144,20 +156,11 @@ def _grid_pairs(t_pos, frame, lane, y, y_search, vid, order, comp, span, lanes_k
     vehicles in one cell the one listed later (larger vehicle id) wins, as in the reference.
     """
     out_t, out_n, out_c = [], [], []
-    key_t = (frame[t_pos] * lanes_k + lane[t_pos]).astype(np.float64)
-    ys = y_search[t_pos]
     yt = y[t_pos]
     for col, d in enumerate((-1, 0, 1)):
-        base = (key_t + d) * span
-        lo = np.searchsorted(comp, base + ys - REACH_FT - 1e-3, side="left")
-        hi = np.searchsorted(comp, base + ys + REACH_FT + 1e-3, side="right")
-        cnt = hi - lo
-        tot = int(cnt.sum())
-        if tot == 0:
+        tgt, nb = _lane_window(t_pos, frame, lane, y_search, order, comp, span, lanes_k, d, -REACH_FT, REACH_FT)
+        if len(tgt) == 0:
             continue
-        tgt = np.repeat(np.arange(len(t_pos)), cnt)
-        pos = np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
-        nb = order[pos]
         dy = y[nb] - yt[tgt]
         ok = np.abs(dy) < REACH_FT
         if d == 0:
@@ -182,22 +185,13 @@ def _grid_pairs(t_pos, frame, lane, y, y_search, vid, order, comp, span, lanes_k
     return tgt[o], nb[o], cell[o]
 
 
-def _ahead_pairs(t_pos, lane, y, y_search, order, comp, span, lanes_k, frame, ahead_ft):
+def _ahead_pairs(t_pos, frame, lane, y, y_search, order, comp, span, lanes_k, ahead_ft):
     """Vehicles from REACH_FT up to `ahead_ft` ahead of target rows `t_pos`, in the target's lane
     and the two beside it: (target, neighbour), every vehicle kept."""
     out_t, out_n = [], []
-    key_t = (frame[t_pos] * lanes_k + lane[t_pos]).astype(np.float64)
-    ys, yt = y_search[t_pos], y[t_pos]
+    yt = y[t_pos]
     for d in (-1, 0, 1):
-        base = (key_t + d) * span
-        lo = np.searchsorted(comp, base + ys + REACH_FT - 1e-3, side="left")
-        hi = np.searchsorted(comp, base + ys + ahead_ft + 1e-3, side="right")
-        cnt = hi - lo
-        tot = int(cnt.sum())
-        if tot == 0:
-            continue
-        tgt = np.repeat(np.arange(len(t_pos)), cnt)
-        nb = order[np.arange(tot) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)]
+        tgt, nb = _lane_window(t_pos, frame, lane, y_search, order, comp, span, lanes_k, d, REACH_FT, ahead_ft)
         dy = y[nb] - yt[tgt]
         ok = (dy >= REACH_FT) & (dy < ahead_ft)
         out_t.append(tgt[ok])
@@ -257,7 +251,7 @@ def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:
         sp = samples[a:a + chunk]
         tgt, nb, cell = _grid_pairs(sp, f0, lane, y, y0, vid, order, comp, span, lanes_k)
         if options.graph_ahead_ft is not None:  # after the grid's neighbours of each target
-            at, an = _ahead_pairs(sp, lane, y, y0, order, comp, span, lanes_k, f0, options.graph_ahead_ft)
+            at, an = _ahead_pairs(sp, f0, lane, y, y0, order, comp, span, lanes_k, options.graph_ahead_ft)
             o = np.argsort(np.r_[tgt, at], kind="stable")
             tgt, nb = np.r_[tgt, at][o], np.r_[nb, an][o]
             cell = np.r_[cell, np.full(len(at), AHEAD_CELL, np.int64)][o]
