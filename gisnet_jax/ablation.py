@@ -38,7 +38,8 @@ VARIANTS = {
     "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
     "gisnet-self_graph": ("gisnet", {"graph": "self"}),  # x_info's layers without the sharing
-    "gisnet-grid_graph": ("gisnet", {"graph_ahead_ft": 0.0}),  # the paper's graph: the grid's vehicles only
+    # the graph also holding the vehicles up to 200 ft ahead of the grid (not in the paper)
+    "gisnet-graph_ahead": ("gisnet", {"graph_ahead_ft": 200.0}),
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
     "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
     # probabilistic output: a bivariate normal per step (MSE, then NLL)

@@ -30,9 +30,6 @@ VAL_AVERAGES = ("geometric", "arithmetic")
 # Gaussian head saved without a rate of their own before its default rose ran at
 # LEGACY_GAUSSIAN_LR; workdir.check_workdir_config knows it, so they are not resumed at another.
 DEFAULT_LR, LEGACY_GAUSSIAN_LR = 4e-3, 1e-3
-# how far ahead of the grid (ft) the graph of a model with x_info reaches by default (docs/recipe.md,
-# section 25); 0 gives the paper's graph of the grid's vehicles
-DEFAULT_GRAPH_AHEAD_FT = 200.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,9 +73,9 @@ class TrainConfig:
     merge_us101_lanes: bool = True
     # for a model with the graph branch (x_info): its graph also holds the vehicles from 90 up
     # to this many ft ahead in the three lanes, which the grid has no cell for (see
-    # ProtocolOptions; not in the paper's grid, docs/recipe.md, section 25). 0 (or None): the
-    # grid's vehicles only, as in the paper. Models without x_info never get them
-    graph_ahead_ft: float | None = DEFAULT_GRAPH_AHEAD_FT
+    # ProtocolOptions; not in the paper, docs/recipe.md, section 25). 0 (or None, the default):
+    # the grid's vehicles only, as in the paper. Models without x_info never get them
+    graph_ahead_ft: float | None = 0.0
     # optimisation
     batch_size: int = 128
     # peak rate of the schedule (None: DEFAULT_LR; see peak_lr); the paper's Adam runs at a
