@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from gisnet_jax.cli import run_cli
+from gisnet_jax.data.protocol import REACH_FT
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.io import write_json
 from gisnet_jax.probe import probe_residuals, probe_table_md
@@ -36,8 +37,8 @@ def main(argv=None):
     preds, cfg_file = wd / "predictions_test.npz", wd / "config.json"
     if not cfg_file.exists() or not preds.exists():
         raise GisnetError(f"{wd}: not a finished run (needs config.json and predictions_test.npz)")
-    if not a.reach > 90.0:
-        raise GisnetError(f"--reach must be more than the grid's 90 ft, not {a.reach:g}")
+    if not a.reach > REACH_FT:
+        raise GisnetError(f"--reach must be more than the grid's {REACH_FT:g} ft, not {a.reach:g}")
     config = train_config_from_dict(json.loads(cfg_file.read_text())["config"])
     prep = load_data(config, log=lambda *x: None)[0]
     d = np.load(preds)

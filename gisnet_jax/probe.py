@@ -21,26 +21,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from gisnet_jax.data.protocol import REACH_FT, T_FUT, Prepared
+from gisnet_jax.data.protocol import REACH_FT, Prepared
+from gisnet_jax.evaluate import FT_TO_M, HORIZON_STEPS, HORIZONS_S
 
 __all__ = ["PROBE_SETS", "probe_residuals", "probe_table_md"]
 
 PROBE_SETS = ("grid", "+ lane ahead", "+ side lanes ahead")
-FT_TO_M = 0.3048
 _SPEED_FRAMES = 10  # 1 s at 10 Hz
 
 
 class _Traffic:
     """The vehicles of each (dataset, frame, lane), sorted along the road."""
 
-    def __init__(self, prep: Prepared):
+    def __init__(self, prep: Prepared, reach_ft: float):
         self.y = np.asarray(prep.y, np.float64)
         vid, ds = np.asarray(prep.row_vid), np.asarray(prep.row_ds).astype(np.int64)
         frame, lane = np.asarray(prep.row_frame).astype(np.int64), np.asarray(prep.row_lane).astype(np.int64)
         self.lanes_k = int(lane.max()) + 3
         self.key = ((ds * (int(frame.max()) + 1) + frame) * self.lanes_k + lane + 1).astype(np.float64)
         y0 = self.y - self.y.min()
-        self.span = float(np.ceil(y0.max() + 2 * 1000.0))
+        self.span = float(np.ceil(y0.max() + 2 * reach_ft + 10))  # lanes' keys never overlap within reach
         self.y0 = y0
         self.order = np.argsort(self.key * self.span + y0, kind="stable")
         self.comp = (self.key * self.span + y0)[self.order]
@@ -81,25 +81,24 @@ def probe_residuals(prep: Prepared, pred: np.ndarray, fut: np.ndarray, mask: np.
                     reach_ft: float = 300.0) -> dict:
     """{"horizons_s", "error_rms_m", "r2": {set: [per horizon]}, "n"} of a run's test predictions
     (predictions_test.npz's arrays, feet, relative to the target at t)."""
-    traffic = _Traffic(prep)
+    traffic = _Traffic(prep, reach_ft)
     rows = np.asarray(prep.s_row)[sample_index].astype(np.int64)
     grid = [traffic.speed(rows)] + traffic.region(rows, 0, 1e-3, REACH_FT)
     lane = traffic.region(rows, 0, REACH_FT, reach_ft)
     side = traffic.region(rows, -1, REACH_FT, reach_ft) + traffic.region(rows, 1, REACH_FT, reach_ft)
-    sets = {"grid": grid, "+ lane ahead": grid + lane, "+ side lanes ahead": grid + lane + side}
+    designs = {"grid": _design(grid), "+ lane ahead": _design(grid + lane),
+               "+ side lanes ahead": _design(grid + lane + side)}
     vid = np.asarray(prep.row_vid)[rows].astype(np.int64) * 7 + np.asarray(prep.row_ds)[rows]
     fit = (vid * 2654435761 % 2**32) % 2 == 0  # half of the vehicles, by a hash of their id
-    steps = [5 * h - 1 for h in range(1, T_FUT // 5 + 1)]
-    out = {"horizons_s": [1, 2, 3, 4, 5], "reach_ft": reach_ft, "error_rms_m": [], "n": [],
-           "r2": {k: [] for k in sets}}
-    for k in steps:
+    out = {"horizons_s": list(HORIZONS_S), "reach_ft": reach_ft, "error_rms_m": [], "n": [],
+           "r2": {k: [] for k in designs}}
+    for k in HORIZON_STEPS:
         ok = mask[:, k]
         err = (fut[:, k, 1] - pred[:, k, 1]).astype(np.float64)
         out["error_rms_m"].append(float(np.sqrt(np.mean(err[ok] ** 2))) * FT_TO_M)
         out["n"].append(int(ok.sum()))
         tr, te = ok & fit, ok & ~fit
-        for name, cols in sets.items():
-            x = _design(cols)
+        for name, x in designs.items():
             beta, *_ = np.linalg.lstsq(x[tr], err[tr], rcond=None)
             resid = err[te] - x[te] @ beta
             out["r2"][name].append(float(1.0 - resid.var() / err[te].var()))

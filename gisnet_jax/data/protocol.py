@@ -196,9 +196,6 @@ def _ahead_pairs(t_pos, frame, lane, y, y_search, order, comp, span, lanes_k, ah
         ok = (dy >= REACH_FT) & (dy < ahead_ft)
         out_t.append(tgt[ok])
         out_n.append(nb[ok])
-    if not out_t:
-        e = np.zeros(0, np.int64)
-        return e, e
     return np.concatenate(out_t), np.concatenate(out_n)
 
 
@@ -252,8 +249,9 @@ def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:
         tgt, nb, cell = _grid_pairs(sp, f0, lane, y, y0, vid, order, comp, span, lanes_k)
         if options.graph_ahead_ft is not None:  # after the grid's neighbours of each target
             at, an = _ahead_pairs(sp, f0, lane, y, y0, order, comp, span, lanes_k, options.graph_ahead_ft)
-            o = np.argsort(np.r_[tgt, at], kind="stable")
-            tgt, nb = np.r_[tgt, at][o], np.r_[nb, an][o]
+            tgt = np.r_[tgt, at]
+            o = np.argsort(tgt, kind="stable")
+            tgt, nb = tgt[o], np.r_[nb, an][o]
             cell = np.r_[cell, np.full(len(at), AHEAD_CELL, np.int64)][o]
         keep = nb - start[nb] >= HIST_FRAMES  # the neighbour needs all 16 history points
         if options.neighbours == "split":

@@ -21,15 +21,14 @@ import flax.linen as nn
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
-from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS, GRAPHS
+from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS, GRAPHS, N_CELLS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
                                      social_grid)
 
 Array = jax.Array
-# the grid's cells; a neighbour's cell N_CELLS (the protocol's AHEAD_CELL) is a vehicle ahead
-# of the grid, which the graph branch sees and the social branches do not
-N_CELLS = GRID_ROWS * GRID_COLS
+# a neighbour's cell N_CELLS (the protocol's AHEAD_CELL) is a vehicle ahead of the grid, which
+# the graph branch sees and the social branches do not
 
 __all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
            "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS",
