@@ -18,10 +18,11 @@ __all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
 # The paper's training as first implemented: plain Adam at a constant rate, the raw
 # parameters evaluated, positions as summed displacements (no constant-velocity residual),
 # every future step alike in the loss, positions alone into the encoder, one encoder shared
-# by the target and its neighbours, the graph of the grid's vehicles alone.
+# by the target and its neighbours, the graph of the grid's vehicles alone with the paper's
+# propagation.
 PAPER_RECIPE = {"lr": 1e-3, "schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement",
                 "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum",
-                "nbr_encoder": "shared", "graph_ahead_ft": 0.0}
+                "nbr_encoder": "shared", "graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}
 
 # name -> (model, switches: ablation switches and training options)
 VARIANTS = {
@@ -38,8 +39,11 @@ VARIANTS = {
     "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
     "gisnet-full_graph": ("gisnet", {"graph": "full"}),
     "gisnet-self_graph": ("gisnet", {"graph": "self"}),  # x_info's layers without the sharing
-    # the graph also holding the vehicles up to 200 ft ahead of the grid (not in the paper)
-    "gisnet-graph_ahead": ("gisnet", {"graph_ahead_ft": 200.0}),
+    # the paper's graph: the grid's vehicles alone, with the paper's propagation; and each
+    # half of the default's change to it (docs/recipe.md, sections 25 and 26)
+    "gisnet-paper_graph": ("gisnet", {"graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}),
+    "gisnet-grid_graph": ("gisnet", {"graph_ahead_ft": 0.0}),
+    "gisnet-symmetric_graph": ("gisnet", {"gcn_norm": "symmetric"}),
     "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
     "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
     # probabilistic output: a bivariate normal per step (MSE, then NLL)

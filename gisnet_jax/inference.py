@@ -1,7 +1,7 @@
 """A jitted CPU predictor for trained models.
 
     from gisnet_jax.inference import load_predictor
-    predictor = load_predictor("runs/gisnet-9723a028")
+    predictor = load_predictor("runs/gisnet-e4c92856")
     future = predictor.predict_scene(hist, nbr_hist, nbr_cell)    # [25, 2] feet
     future_m = predictor.predict_scene(hist_m, nbr_m, nbr_cell, units="m")  # metres in, metres out
 

@@ -250,7 +250,7 @@ def test_the_likeliest_mode_default_names_new_maneuver_runs_only():
     assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest"
     # one decoder: the field is recorded as "labelled" whatever is asked, and names do not move
     assert model_config("gisnet", maneuver_branches="labelled_and_likeliest").maneuver_branches == "labelled"
-    assert TrainConfig().run_name() == "gisnet-9723a028"  # README's default run
+    assert TrainConfig().run_name() == "gisnet-e4c92856"  # README's default run
     # a maneuver run at the new default cannot meet one trained on the labelled branch alone
     man = dict(head="gaussian", maneuvers=True)
     assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest").run_name()

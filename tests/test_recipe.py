@@ -566,26 +566,41 @@ def test_val_average_geometric_picks_the_best_checkpoint_by_the_geometric_mean()
         TrainConfig(val_average="median")
 
 
-def test_the_graph_beyond_the_grid_is_an_option_that_names_new_runs_and_leaves_models_without_x_info_alone(tmp_path):
-    """docs/recipe.md, section 25: --graph-ahead FT reaches FT ft ahead of the grid for a model with
-    x_info only; the default is the paper's grid-only graph, so every earlier run keeps its name,
-    and a workdir saved before the option (no graph_ahead_ft in its config) resumes as it was."""
+def test_the_graph_beyond_the_grid_with_the_mean_is_the_default_for_x_info_and_old_workdirs_resume(tmp_path):
+    """docs/recipe.md, sections 25 and 26: a model with x_info reaches 200 ft ahead of the grid and
+    its star graph propagates as a mean. A gisnet workdir saved before (no graph_ahead_ft in its
+    config, the paper's propagation in its model config) is the paper's graph, which
+    --graph-ahead 0 --gcn-norm symmetric resumes and the plain command refuses; the new default
+    has a name of its own; cs_lstm, v_lstm and cv keep theirs and never get the reach."""
     import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.ablation import VARIANTS
+    from gisnet_jax.ablation import PAPER_RECIPE, VARIANTS
     from gisnet_jax.errors import ConfigMismatchError
 
-    assert TrainConfig().graph_ahead() is None and TrainConfig(graph_ahead_ft=300).graph_ahead() == 300.0
-    assert TrainConfig().run_name() == TrainConfig(graph_ahead_ft=0.0).run_name() == TrainConfig(graph_ahead_ft=None).run_name()
-    assert TrainConfig().run_name() != TrainConfig(graph_ahead_ft=200.0).run_name()
-    assert VARIANTS["gisnet-graph_ahead"][1] == {"graph_ahead_ft": 200.0}
+    assert TrainConfig().graph_ahead() == 200.0 and TrainConfig(graph_ahead_ft=300).graph_ahead() == 300.0
+    assert TrainConfig(graph_ahead_ft=0.0).graph_ahead() is None and TrainConfig(graph_ahead_ft=None).graph_ahead() is None
+    assert model_config("gisnet").gcn_norm == "mean"
+    assert model_config("gisnet", graph="self").gcn_norm == model_config("cs_lstm").gcn_norm == "symmetric"
+    names = {TrainConfig(**kw).run_name() for kw in ({}, dict(graph_ahead_ft=0.0), dict(gcn_norm="symmetric"),
+                                                     dict(graph_ahead_ft=0.0, gcn_norm="symmetric"))}
+    assert len(names) == 4  # each half of the change is another run
+    assert TrainConfig(gcn_norm="mean").run_name() == TrainConfig().run_name()
+    assert VARIANTS["gisnet-paper_graph"][1] == {"graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}
+    assert VARIANTS["gisnet-grid_graph"][1] == {"graph_ahead_ft": 0.0}
+    assert VARIANTS["gisnet-symmetric_graph"][1] == {"gcn_norm": "symmetric"}
+    assert PAPER_RECIPE["graph_ahead_ft"] == 0.0 and PAPER_RECIPE["gcn_norm"] == "symmetric"
+
     old = {k: v for k, v in TrainConfig().to_dict().items() if k != "graph_ahead_ft"}
-    (tmp_path / "config.json").write_text(json.dumps({"config": old,
-                                                      "model_config": dataclasses.asdict(model_config("gisnet"))}))
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig()) == "resume"
+    old_model = {**dataclasses.asdict(model_config("gisnet")), "gcn_norm": "symmetric"}
+    (tmp_path / "config.json").write_text(json.dumps({"config": old, "model_config": old_model}))
     with pytest.raises(ConfigMismatchError, match="--graph-ahead: 0.0 there, 200.0 now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(graph_ahead_ft=200.0))
-    for name in ("cs_lstm", "v_lstm"):  # the reach is nothing to them, given or not
+        wdmod.check_workdir_config(tmp_path, TrainConfig())
+    with pytest.raises(ConfigMismatchError, match="gcn_norm"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(graph_ahead_ft=0.0))
+    assert wdmod.check_workdir_config(tmp_path, TrainConfig(graph_ahead_ft=0.0, gcn_norm="symmetric")) == "resume"
+    for name in ("cs_lstm", "v_lstm", "cv"):  # the reach is nothing to them, given or not
+        assert TrainConfig(model=name).graph_ahead() is None
         old = {k: v for k, v in TrainConfig(model=name).to_dict().items() if k != "graph_ahead_ft"}
         (tmp_path / "config.json").write_text(json.dumps({"config": old,
                                                           "model_config": dataclasses.asdict(model_config(name))}))
+        assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name)) == "resume"
         assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name, graph_ahead_ft=300.0)) == "resume"

@@ -240,8 +240,7 @@ def test_predictor_matches_training_forward_pass_and_checks_input(run_a, synth_d
         (dict(hist=h[:10]), "hist: shape"),
         (dict(hist=np.where(np.arange(16)[:, None] == 3, np.nan, h)), "NaN"),
         (dict(hist=h + 5.0), r"last point must be \(0, 0\)"),
-        (dict(hist=h, nbr_hist=nh, nbr_cell=nc + 39), "expected 0..38; 39 .ahead of the grid. only for a model "
-                                                       "trained with --graph-ahead"),
+        (dict(hist=h, nbr_hist=nh, nbr_cell=nc + 40), r"expected 0..39 \(39: ahead of the grid\)"),
         (dict(hist=h, nbr_hist=nh[:, :, :1], nbr_cell=nc), "nbr_hist: shape"),
         (dict(hist=h.astype(str), nbr_hist=None, nbr_cell=None), "dtype"),
     ]
@@ -474,8 +473,9 @@ def test_rmse_components_split_the_error_across_and_along_the_road(prepared):
 
 
 def test_graph_ahead_runs_end_to_end_and_its_predictor_takes_those_vehicles(synth_dir, tmp_path):
-    """--graph-ahead: prepared, trained and scored with the vehicles ahead of the grid, and the
-    workdir's predictor takes them (cell 39, frame checks on) and gives the scored predictions."""
+    """--graph-ahead (default 200 ft for a model with x_info): prepared, trained and scored with
+    the vehicles ahead of the grid, and the workdir's predictor takes them (cell 39, frame checks
+    on) and gives the scored predictions."""
     from gisnet_jax.data.batching import BatchSpec, make_batch
     from gisnet_jax.data.protocol import AHEAD_CELL
     from gisnet_jax.errors import GisnetError
@@ -485,13 +485,14 @@ def test_graph_ahead_runs_end_to_end_and_its_predictor_takes_those_vehicles(synt
         tiny(synth_dir, graph_ahead_ft=60.0)
     with pytest.raises(GisnetError, match="no cell for --gcn-cell-embed"):
         tiny(synth_dir, graph_ahead_ft=200.0, gcn_cell_embed=True)
-    cfg = tiny(synth_dir, graph_ahead_ft=200.0, nbr_fuse_init="lecun")
-    assert cfg.protocol().graph_ahead_ft == 200.0 and tiny(synth_dir).protocol().graph_ahead_ft is None
-    assert cfg.run_name() != tiny(synth_dir, nbr_fuse_init="lecun").run_name()
+    cfg = tiny(synth_dir, nbr_fuse_init="lecun")  # the default reach, 200 ft
+    assert cfg.protocol().graph_ahead_ft == 200.0
+    assert tiny(synth_dir, graph_ahead_ft=0.0).protocol().graph_ahead_ft is None
+    assert cfg.run_name() != tiny(synth_dir, nbr_fuse_init="lecun", graph_ahead_ft=0.0).run_name()
     for model in ("cs_lstm", "v_lstm", "cv"):  # no graph branch: the grid's vehicles, and the name they had
-        assert tiny(synth_dir, model=model, graph_ahead_ft=200.0).protocol().graph_ahead_ft is None
-        assert tiny(synth_dir, model=model, graph_ahead_ft=200.0).run_name() == tiny(synth_dir, model=model).run_name()
-    assert tiny(synth_dir, use_info=False, graph_ahead_ft=200.0).protocol().graph_ahead_ft is None
+        assert tiny(synth_dir, model=model).protocol().graph_ahead_ft is None
+        assert tiny(synth_dir, model=model).run_name() == tiny(synth_dir, model=model, graph_ahead_ft=0.0).run_name()
+    assert tiny(synth_dir, use_info=False).protocol().graph_ahead_ft is None
     train_and_evaluate(cfg, tmp_path, log=lambda *a: None, progress=False)
     prep = load_data(cfg, log=lambda *a: None)[0]
     pred = load_predictor(tmp_path)

@@ -63,11 +63,11 @@ class ModelConfig:
     gcn_width: int = 64
     graph: str = "star"  # "star" (paper), "full" or "self" (no edges: a control; see graph.GRAPHS)
     gcn_cell_embed: bool = False  # the GCN's nodes also carry an embedding of their grid cell (not in the paper)
-    # the star graph's propagation: "symmetric" (the paper's D^-1/2 (A+I) D^-1/2) or "mean"
-    # (D^-1 (A+I), not in the paper: each node averages itself and its neighbours, so x_info
-    # does not grow with the number of vehicles around; docs/recipe.md, section 18). Without
-    # the star graph's GCN it is "symmetric", recorded so
-    gcn_norm: str = "symmetric"
+    # the star graph's propagation: "mean" (default; D^-1 (A+I), not in the paper: each node
+    # averages itself and its neighbours, so x_info does not grow with the number of vehicles
+    # around; docs/recipe.md, sections 18, 25 and 26) or "symmetric" (the paper's
+    # D^-1/2 (A+I) D^-1/2). Without the star graph's GCN it is "symmetric", recorded so
+    gcn_norm: str = "mean"
     # the star graph's output at the target, x_info: "node" (the paper's: the last layer sums
     # its own features and its neighbours'); not in the paper: "neighbours" (its self loop left
     # out of that sum, so that x_info is what reaches the target from its neighbours alone, zero
@@ -202,7 +202,7 @@ class ModelConfig:
             object.__setattr__(self, "gcn_target_encoder", "target")
         if self.social != "conv":  # no conv windows to average
             object.__setattr__(self, "social_norm", "sum")
-        if not self.use_info or self.graph != "star":  # no star-graph propagation to normalise
+        if not self.use_info or self.graph != "star" or self.name == "cv":  # no star-graph propagation to normalise
             object.__setattr__(self, "gcn_norm", "symmetric")
             object.__setattr__(self, "gcn_readout", "node")
         if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were

@@ -30,6 +30,9 @@ VAL_AVERAGES = ("geometric", "arithmetic")
 # Gaussian head saved without a rate of their own before its default rose ran at
 # LEGACY_GAUSSIAN_LR; workdir.check_workdir_config knows it, so they are not resumed at another.
 DEFAULT_LR, LEGACY_GAUSSIAN_LR = 4e-3, 1e-3
+# how far ahead of the grid (ft) the graph of a model with x_info reaches by default
+# (docs/recipe.md, sections 25 and 26); 0 gives the paper's graph of the grid's vehicles
+DEFAULT_GRAPH_AHEAD_FT = 200.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,9 +76,9 @@ class TrainConfig:
     merge_us101_lanes: bool = True
     # for a model with the graph branch (x_info): its graph also holds the vehicles from 90 up
     # to this many ft ahead in the three lanes, which the grid has no cell for (see
-    # ProtocolOptions; not in the paper, docs/recipe.md, section 25). 0 (or None, the default):
-    # the grid's vehicles only, as in the paper. Models without x_info never get them
-    graph_ahead_ft: float | None = 0.0
+    # ProtocolOptions; not in the paper, docs/recipe.md, sections 25 and 26). 0 (or None): the
+    # grid's vehicles only, as in the paper. Models without x_info never get them
+    graph_ahead_ft: float | None = DEFAULT_GRAPH_AHEAD_FT
     # optimisation
     batch_size: int = 128
     # peak rate of the schedule (None: DEFAULT_LR; see peak_lr); the paper's Adam runs at a
@@ -197,7 +200,7 @@ _NEUTRAL = {"batch_shards": 1, "head": None, "mse_steps": None, "maneuvers": Non
 # model defaults that changed after runs were named, with the value they had: a run left at
 # the new default is named as if the switch were given, so it never meets an old run's workdir
 _MODEL_DEFAULT_WAS = {"enc_input": "position", "maneuver_branches": "labelled", "nbr_fuse_init": "lecun",
-                      "social_norm": "sum", "nbr_encoder": "shared"}
+                      "social_norm": "sum", "nbr_encoder": "shared", "gcn_norm": "symmetric"}
 
 
 def build_model(config: TrainConfig):
@@ -251,7 +254,7 @@ ABLATION_FLAGS = (
     ("--gcn-norm", "gcn_norm", dict(choices=GCN_NORMS, help="the star graph's propagation: symmetric (the "
                                                            "paper's D^-1/2 (A+I) D^-1/2) or mean (D^-1 (A+I): "
                                                            "x_info does not grow with the number of "
-                                                           "neighbours; not in the paper)")),
+                                                           "neighbours; not in the paper; the default)")),
     ("--gcn-readout", "gcn_readout", dict(choices=GCN_READOUTS, help="x_info, the star graph's output at the "
                                                                      "target: node (the paper's), neighbours (its "
                                                                      "own self loop left out of the last layer) or "
@@ -325,8 +328,8 @@ DATA_FLAGS = (
     ("--graph-ahead", "graph_ahead_ft",
      dict(type=float, metavar="FT", help="a model with the graph branch also gets the vehicles from 90 up to FT "
                                          "ft ahead in the target's lane and the two beside it, which its graph "
-                                         "sees and the social grid has no cell for (not in the paper); 0: the "
-                                         "grid's vehicles only, as in the paper")),
+                                         "sees and the social grid has no cell for (not in the paper; default "
+                                         f"{DEFAULT_GRAPH_AHEAD_FT:g}); 0: the grid's vehicles only, as in the paper")),
 )
 
 TRAIN_FLAGS = (
