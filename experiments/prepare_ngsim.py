@@ -26,18 +26,20 @@ def add_protocol_flags(p: argparse.ArgumentParser) -> None:
                         "training)")
     p.add_argument("--keep-us101-lanes", action="store_true",
                    help="keep US-101 lane ids >= 6 apart (the reference merges them into lane 6)")
-    p.add_argument("--graph-ahead", type=float, metavar="FT",
+    p.add_argument("--graph-ahead", type=float, metavar="FT", default=TrainConfig.graph_ahead_ft,
                    help="also the vehicles from 90 up to FT ft ahead in the three lanes, for the graph branch "
-                        "(not in the paper; default: the grid's only)")
+                        f"(not in the paper; default {TrainConfig.graph_ahead_ft:g}, as a training run of a model "
+                        "with x_info gets them); 0: the grid's only, as models without x_info get them")
     p.add_argument("--strict", action="store_true",
                    help="treat anomalies (duplicate rows, repeated vehicle-frame keys, track gaps) as errors")
 
 
 def protocol_options(a) -> ProtocolOptions:
-    if a.graph_ahead is not None and not a.graph_ahead > REACH_FT:
-        raise GisnetError(f"--graph-ahead must be more than the grid's {REACH_FT:g} ft, not {a.graph_ahead:g}")
+    if a.graph_ahead and not a.graph_ahead > REACH_FT:
+        raise GisnetError(f"--graph-ahead must be 0 (the grid's vehicles only) or more than the grid's "
+                          f"{REACH_FT:g} ft, not {a.graph_ahead:g}")
     return ProtocolOptions(neighbours=a.neighbours, merge_us101_lanes=not a.keep_us101_lanes,
-                           graph_ahead_ft=a.graph_ahead)
+                           graph_ahead_ft=a.graph_ahead or None)
 
 
 def main(argv=None):
