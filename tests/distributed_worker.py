@@ -21,6 +21,9 @@ from gisnet_jax.training.sharding import (AXIS, GlobalBatches, local_copy, make_
 from gisnet_jax.training.step import make_sharded_train_step
 
 STEPS, BATCH, CLIP, LR = 20, 32, 0.5, 0.05
+# x_info's fuse rows drawn, so that the graph branch enters from the first step (see
+# test_sharding.test_sharded_step_equals_the_single_device_step)
+MODEL = {"nbr_fuse_init": "lecun"}
 
 
 def global_batches(prep):
@@ -41,7 +44,7 @@ def main(port, pid, data_dir, out):
     mesh = make_mesh()
     assert mesh.size == 2 and jax.local_device_count() == 1
     to_devices = GlobalBatches(prep, sub, mesh)
-    mcfg = model_config("gisnet")
+    mcfg = model_config("gisnet", **MODEL)
     tx = optimizer()
     state = replicate(init_state(create_model(mcfg), tx, make_batch(prep, plan[0][0], sub), 0, 0.995), mesh)
     step = make_sharded_train_step(create_model(mcfg, AXIS), tx, 0.995, mesh)

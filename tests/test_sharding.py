@@ -45,7 +45,11 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
     cfg = TrainConfig(batch_size=32, clip_norm=0.5, batch_shards=shards)
     sub = sub_spec(prep, cfg.batch_size, shards)
     plan = plan_global_batches(prep.nbr_counts(), epoch_order(prep.split_indices("train"), 0, 0, True), sub, shards)[:20]
-    mcfg = model_config("gisnet", **({} if nll_beta is None else {"head": "gaussian"}))
+    # x_info's fuse rows drawn (lecun), not zero: the graph branch then enters the loss from the
+    # first step, so a sharding defect in its segment sums would show at once. From zero rows it
+    # enters as they grow, and with the mean propagation the float noise that no two reduction
+    # orders share grows with them, to 2e-5 of the loss by step 14 (2e-6 with drawn rows)
+    mcfg = model_config("gisnet", nbr_fuse_init="lecun", **({} if nll_beta is None else {"head": "gaussian"}))
     loss_kw = {} if nll_beta is None else {"nll_from": 0, "nll_beta": nll_beta}
     # SGD: Adam turns the float-level noise in gradients that are zero in exact arithmetic
     # (the fuse layer's bias under batch norm) into full-size steps, so two equal runs drift
@@ -101,7 +105,7 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
 
     prep, _ = prepare(synth_dir, tmp_path / "cache_single", log=lambda *a: None)
     sub, plan = w.global_batches(prep)
-    mcfg = model_config("gisnet")
+    mcfg = model_config("gisnet", **w.MODEL)
     tx, model = w.optimizer(), create_model(mcfg)
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
     state = init_state(model, tx, make_batch(prep, plan[0][0], sub), 0, 0.995)
