@@ -604,3 +604,25 @@ def test_the_graph_beyond_the_grid_with_the_mean_is_the_default_for_x_info_and_o
                                                           "model_config": dataclasses.asdict(model_config(name))}))
         assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name)) == "resume"
         assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name, graph_ahead_ft=300.0)) == "resume"
+
+
+def test_the_default_budget_is_2500_steps_and_a_run_of_the_old_budget_is_extended(tmp_path):
+    """2,500 steps since docs/recipe.md, section 27 (1,500 before). The run name leaves the
+    budget out, so a finished 1,500-step default run is the plain command's run, extended;
+    a smaller budget than the workdir's is refused."""
+    import gisnet_jax.training.workdir as wdmod
+    from gisnet_jax.errors import ConfigMismatchError
+
+    cfg = TrainConfig()
+    assert cfg.max_steps == 2500 and cfg.epochs is None
+    assert cfg.run_name() == TrainConfig(max_steps=1500).run_name()
+    # the cosine schedule of a default run ends at its last step, at 1% of the peak
+    lr = learning_rate(cfg, cfg.max_steps)
+    assert float(lr(cfg.max_steps)) == pytest.approx(0.01 * 4e-3) and float(lr(1500)) > 0.3 * 4e-3
+    old = TrainConfig(max_steps=1500)
+    (tmp_path / "config.json").write_text(json.dumps({"config": old.to_dict(),
+                                                      "model_config": dataclasses.asdict(model_config("gisnet"))}))
+    assert wdmod.check_workdir_config(tmp_path, cfg) == "extend"
+    assert wdmod.check_workdir_config(tmp_path, old) == "resume"
+    with pytest.raises(ConfigMismatchError, match="--max-steps: 1500 there, 1000 now"):
+        wdmod.check_workdir_config(tmp_path, TrainConfig(max_steps=1000))

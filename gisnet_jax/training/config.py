@@ -93,7 +93,7 @@ class TrainConfig:
     ema: float = 0.995  # decay of the parameter average that is evaluated and saved (0: the raw parameters)
     clip_norm: float = 10.0
     seed: int = 0
-    max_steps: int | None = 1500
+    max_steps: int | None = 2500
     epochs: float | None = None
     eval_every: int = 150
     eval_batches: int = 20  # validation batches (of eval_batch_size) per evaluation during training
