@@ -13,9 +13,8 @@ import sys
 
 from gisnet_jax.cli import run_cli
 from gisnet_jax.data.cache import prepare
-from gisnet_jax.data.protocol import NEIGHBOURS, REACH_FT, ProtocolOptions
-from gisnet_jax.errors import GisnetError
-from gisnet_jax.training.config import TrainConfig
+from gisnet_jax.data.protocol import NEIGHBOURS, ProtocolOptions
+from gisnet_jax.training.config import TrainConfig, check_graph_ahead
 
 
 def add_protocol_flags(p: argparse.ArgumentParser) -> None:
@@ -35,9 +34,7 @@ def add_protocol_flags(p: argparse.ArgumentParser) -> None:
 
 
 def protocol_options(a) -> ProtocolOptions:
-    if a.graph_ahead and not a.graph_ahead > REACH_FT:
-        raise GisnetError(f"--graph-ahead must be 0 (the grid's vehicles only) or more than the grid's "
-                          f"{REACH_FT:g} ft, not {a.graph_ahead:g}")
+    check_graph_ahead(a.graph_ahead)
     return ProtocolOptions(neighbours=a.neighbours, merge_us101_lanes=not a.keep_us101_lanes,
                            graph_ahead_ft=a.graph_ahead or None)
 

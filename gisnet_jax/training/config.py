@@ -35,6 +35,13 @@ DEFAULT_LR, LEGACY_GAUSSIAN_LR = 4e-3, 1e-3
 DEFAULT_GRAPH_AHEAD_FT = 200.0
 
 
+def check_graph_ahead(ft: float | None) -> None:
+    """--graph-ahead must be 0 or None (the grid's vehicles only) or reach beyond the grid."""
+    if ft and not ft > REACH_FT:
+        raise GisnetError(f"--graph-ahead must be 0 (the grid's vehicles only) or more than the grid's "
+                          f"{REACH_FT:g} ft, not {ft:g}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Every option of a training run; written to ``config.json`` in the workdir."""
@@ -137,9 +144,7 @@ class TrainConfig:
             raise GisnetError(f"--nll-beta must be 0 or more, not {self.nll_beta:g}")
         if self.init_from is not None and self.model == "cv":
             raise GisnetError("--init-from: cv has no parameters to start from")
-        if self.graph_ahead_ft and not self.graph_ahead_ft > REACH_FT:
-            raise GisnetError(f"--graph-ahead must be 0 (the grid's vehicles only) or more than the grid's "
-                              f"{REACH_FT:g} ft, not {self.graph_ahead_ft:g}")
+        check_graph_ahead(self.graph_ahead_ft)
         if self.graph_ahead() is not None and self.model_overrides().get("gcn_cell_embed"):
             raise GisnetError("--graph-ahead: the vehicles ahead of the grid have no cell for --gcn-cell-embed; "
                               "give --graph-ahead 0 with it")
