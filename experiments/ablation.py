@@ -1,10 +1,11 @@
 """Trains the baselines and GISNet's ablations with one data set, one budget and the same seeds.
 
-    python -m experiments.ablation --workdir runs/ablation --max-steps 2000 --seeds 0 1 2
-    python -m experiments.ablation --workdir runs/ablation --models cv cs_lstm gisnet gisnet-no_info
+    python -m experiments.ablation --workdir runs/ablation --seeds 0 1 2
+    python -m experiments.ablation --workdir runs/ablation --models cv cs_lstm gisnet cs_lstm-paper gisnet-paper
 
 Each variant and seed trains in WORKDIR/<variant>-seed<k> (resumable; finished runs are
-reused). Writes WORKDIR/ablation.md and ablation.json: RMSE per horizon for every variant,
+reused). A variant is a preset, a model and config fields (gisnet_jax/ablation.py,
+VARIANTS); the sweep's --preset and flags apply to every variant, under its own fields. Writes WORKDIR/ablation.md and ablation.json: RMSE per horizon for every variant,
 mean ± std over seeds, and the improvement over cs_lstm and cv in percent.
 
 Across machines (a job array): each job runs its part, then one job merges:
@@ -18,18 +19,18 @@ import argparse
 import sys
 
 from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, merge_ablation, run_ablation
-from gisnet_jax.cli import run_cli
-from gisnet_jax.training.config import add_flags, config_from_args
+from gisnet_jax.cli import add_config_flags, given_fields, run_cli
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__, allow_abbrev=False,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", required=True, help="folder of the sweep")
     p.add_argument("--models", nargs="+", default=list(DEFAULT_VARIANTS), choices=list(VARIANTS), metavar="VARIANT",
                    help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; all: {' '.join(VARIANTS)})")
     p.add_argument("--seeds", nargs="+", type=int, default=[0], help="seeds (default 0)")
-    # recipe switches (--dropout, --nbr-dropout, ...) apply to every variant, under its own switches
-    add_flags(p, groups=("data", "ablation", "train"), exclude=("seed", "init_from"))
+    # every config field but those that each run sets: its model, seed and starting point
+    add_config_flags(p, exclude=("model.name", "train.seed", "train.init_from"))
     p.add_argument("--init-from", metavar="SWEEP", help="another sweep's --workdir: each run (but cv's) starts from "
                                                        "the parameters of that sweep's run of the same variant and "
                                                        "seed (fine-tuning; not in the paper)")
@@ -39,11 +40,16 @@ def main(argv=None):
                                                                   "the I-th (0-based), for job arrays")
     part.add_argument("--merge", action="store_true", help="summarise the finished runs of every part; trains nothing")
     a = p.parse_args(argv)
-    # every variant and seed trains with these options; the variant's own switches go on top
-    base = config_from_args(a)
+    given = given_fields(a)
+    # the command that trains the sweep, recorded in ablation.json (a part's --shard or --merge left out)
+    args = list(sys.argv[1:] if argv is None else argv)
+    if a.shard is not None:
+        del args[args.index("--shard"):args.index("--shard") + 2]
+    command = " ".join(["python -m experiments.ablation", *(x for x in args if x != "--merge")])
     if a.merge:
-        merge_ablation(base, a.workdir, a.models, a.seeds)
-    elif run_ablation(base, a.workdir, a.models, a.seeds, progress=not a.no_progress, shard=a.shard) is None:
+        merge_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, command)
+    elif run_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, progress=not a.no_progress,
+                      shard=a.shard, command=command) is None:
         return
     print(open(f"{a.workdir}/ablation.md").read())
 

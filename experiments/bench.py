@@ -53,8 +53,9 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
     """(training samples/s, seconds of the first step: tracing and compiling it)."""
     import jax
 
+    from gisnet_jax.config import TrainConfig
     from gisnet_jax.models.factory import create_model, model_config
-    from gisnet_jax.training import TrainConfig, init_state, make_optimizer, make_train_step
+    from gisnet_jax.training import init_state, make_optimizer, make_train_step
 
     b = synthetic_batch(batch, nbrs)
     model = create_model(model_config(model_name))
@@ -89,10 +90,10 @@ def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devi
     import jax
     from jax.sharding import NamedSharding, PartitionSpec as P
 
+    from gisnet_jax.config import TrainConfig
     from gisnet_jax.models.factory import create_model, model_config
-    from gisnet_jax.training import TrainConfig, init_state, make_optimizer
+    from gisnet_jax.training import init_state, make_optimizer, make_train_step
     from gisnet_jax.training.sharding import AXIS, make_mesh, replicate
-    from gisnet_jax.training.step import make_sharded_train_step
 
     mesh = make_mesh()
     parts = [synthetic_batch(batch // devices, nbrs, seed=i) for i in range(devices)]
@@ -101,7 +102,7 @@ def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devi
     cfg = TrainConfig()
     tx = make_optimizer(cfg, cfg.max_steps)
     state = replicate(init_state(create_model(mcfg), tx, parts[0], 0, cfg.ema), mesh)
-    step = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh)
+    step = make_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh=mesh)
     return _time_steps(step, state, b, batch, steps)[0]
 
 

@@ -11,7 +11,6 @@ section 25.
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -31,19 +30,19 @@ def main(argv=None):
                    help="how far ahead the traffic beyond the grid is taken (default 300 ft)")
     p.add_argument("--json", help="write the figures to this file")
     a = p.parse_args(argv)
-    from gisnet_jax.training import load_data, train_config_from_dict
+    from gisnet_jax.training import load_data, load_run_config
 
     wd = Path(a.workdir)
-    preds, cfg_file = wd / "predictions_test.npz", wd / "config.json"
-    if not cfg_file.exists() or not preds.exists():
+    preds = wd / "predictions_test.npz"
+    if not (wd / "config.json").exists() or not preds.exists():
         raise GisnetError(f"{wd}: not a finished run (needs config.json and predictions_test.npz)")
     if not a.reach > REACH_FT:
         raise GisnetError(f"--reach must be more than the grid's {REACH_FT:g} ft, not {a.reach:g}")
-    config = train_config_from_dict(json.loads(cfg_file.read_text())["config"])
+    config = load_run_config(wd)
     prep = load_data(config, log=lambda *x: None)[0]
     d = np.load(preds)
     res = probe_residuals(prep, d["pred"], d["fut"], d["mask"], d["sample_index"], reach_ft=a.reach)
-    print(probe_table_md(res, f"{wd}: {config.model}"), end="")
+    print(probe_table_md(res, f"{wd}: {config.model.name}"), end="")
     if a.json:
         write_json(a.json, res)
         print(f"wrote {a.json}")

@@ -1,18 +1,13 @@
 """Trains a model on NGSIM (or the embedded synthetic default) and prints its Table I row.
 
-    python -m experiments.train_ngsim                       # GISNet on the synthetic default
-    python -m experiments.train_ngsim --data-dir ~/ngsim --model cs_lstm --epochs 5
+    python -m experiments.train_ngsim                                  # GISNet, the default preset
+    python -m experiments.train_ngsim --preset paper --model cs_lstm   # CS-LSTM as its authors trained it
+    python -m experiments.train_ngsim --data-dir ~/ngsim --model.gcn_norm symmetric
 
-Writes to --workdir (default runs/<model>-<hash of the options but the budget>): config.json, metrics.jsonl,
-checkpoints/ (latest few and best), results.json, rmse_table.md, predictions_test.npz.
-Run the same command again to resume after an interruption; a finished run's results are reused,
-and the same command with a larger --max-steps or --epochs trains it further.
-
-Several devices and processes (README, "Scaling out"):
-
-    python -m experiments.train_ngsim --devices 2                     # 2 CPU devices, one process
-    python -m experiments.train_ngsim --coordinator 127.0.0.1:7777 --num-processes 2 --process-id 0 --workdir runs/x
-    srun python -m experiments.train_ngsim --workdir runs/x           # SLURM: processes found by themselves
+Writes to --workdir (default runs/<model>-<hash of the configuration>): config.json,
+metrics.jsonl, checkpoints/, results.json, rmse_table.md, predictions_test.npz. The same
+command again resumes an interrupted run or reuses a finished one; with a larger
+--max-steps or --epochs it trains the run further. Every flag: docs/cli.md (or --help-all).
 """
 
 import argparse
@@ -21,23 +16,20 @@ import os
 import sys
 from pathlib import Path
 
-from gisnet_jax.cli import run_cli
+from gisnet_jax.cli import add_config_flags, config_from_args, run_cli
 from gisnet_jax.errors import GisnetError
-from gisnet_jax.models.factory import MODEL_NAMES
 from gisnet_jax.training import train_and_evaluate
-from gisnet_jax.training.config import add_flags, config_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--model", default="gisnet", choices=MODEL_NAMES, help="model to train (default gisnet)")
-    p.add_argument("--workdir", help="run folder (default runs/<model>-<hash of the options>, so the same command "
-                                     "resumes an interrupted run or reuses a finished one)")
-    add_flags(p)
+    p = argparse.ArgumentParser(prog="python -m experiments.train_ngsim", description=__doc__, allow_abbrev=False,
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                usage="%(prog)s [--preset NAME] [--model NAME] [--data-dir DIR] [options]")
+    p.add_argument("--workdir", help="run folder (default runs/<model>-<hash of the configuration>)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
-    s = p.add_argument_group("devices and processes (a batch is split across every device of every process)")
-    s.add_argument("--devices", type=int, default=1, help="CPU devices in this process (default 1; on a GPU host, "
-                                                          "the GPUs are the devices)")
+    add_config_flags(p)
+    s = p.add_argument_group("devices and processes (README, Scaling out)")
+    s.add_argument("--devices", type=int, default=1, help="CPU devices in this process (default 1)")
     s.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, for a run of several processes")
     s.add_argument("--num-processes", type=int, help="processes of the run (with --coordinator)")
     s.add_argument("--process-id", type=int, help="this process's number, 0 .. num-processes - 1")
@@ -53,11 +45,9 @@ def main(argv=None):
     import jax
 
     primary = jax.process_index() == 0
-    if "batch_shards" not in vars(a):  # one sub-batch per device, or as the workdir's run was made
-        a.batch_shards = _saved_batch_shards(a.workdir) or jax.device_count()
-    config = config_from_args(a)
-    if config.nll_beta > 0 and config.head != "gaussian":
-        raise GisnetError("--nll-beta weighs the NLL, so it needs --head gaussian")
+    shards = {} if "train.batch_shards" in vars(a) else {  # one sub-batch per device, or as the workdir's run was made
+        "train.batch_shards": _saved_batch_shards(a.workdir) or jax.device_count()}
+    config = config_from_args(a, **shards)
     workdir = a.workdir or f"runs/{config.run_name()}"
     if distributed and a.workdir is None:
         raise GisnetError("a run of several processes needs --workdir (the same shared folder for every process)")
@@ -84,7 +74,7 @@ def _saved_batch_shards(workdir):
     path = Path(workdir) / "config.json" if workdir else None
     if path is None or not path.exists():
         return None
-    return json.loads(path.read_text()).get("config", {}).get("batch_shards", 1)
+    return json.loads(path.read_text()).get("config", {}).get("train", {}).get("batch_shards")
 
 
 if __name__ == "__main__":

@@ -2,92 +2,95 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
+from gisnet_jax.config import Config, resolve
 from gisnet_jax.errors import GisnetError
-from gisnet_jax.io import write_atomic_text, write_json
 from gisnet_jax.evaluate import PUBLISHED
-from gisnet_jax.training import TrainConfig, train_and_evaluate
+from gisnet_jax.io import write_atomic_text, write_json
+from gisnet_jax.training import train_and_evaluate
 
-__all__ = ["VARIANTS", "run_ablation", "merge_ablation", "ablation_markdown"]
+__all__ = ["VARIANTS", "DEFAULT_VARIANTS", "variant_config", "run_ablation", "merge_ablation", "ablation_markdown"]
 
-# The paper's training as first implemented: plain Adam at a constant rate, the raw
-# parameters evaluated, positions as summed displacements (no constant-velocity residual),
-# every future step alike in the loss, positions alone into the encoder, one encoder shared
-# by the target and its neighbours, the graph of the grid's vehicles alone with the paper's
-# propagation.
-PAPER_RECIPE = {"lr": 1e-3, "schedule": "constant", "warmup_steps": 0, "ema": 0.0, "output": "displacement",
-                "step_weight_power": 0.0, "enc_input": "position", "nbr_fuse_init": "lecun", "social_norm": "sum",
-                "nbr_encoder": "shared", "graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}
-
-# name -> (model, switches: ablation switches and training options)
+# name -> (model, preset (None: the sweep's), dotted config fields on top)
 VARIANTS = {
-    "cv": ("cv", {}),
-    "v_lstm": ("v_lstm", {}),
-    "s_lstm": ("s_lstm", {}),
-    "cs_lstm": ("cs_lstm", {}),
-    "nls_lstm": ("nls_lstm", {}),
-    "gisnet": ("gisnet", {}),
-    "gisnet-no_traj": ("gisnet", {"use_traj": False}),
-    "gisnet-no_social": ("gisnet", {"social": "none"}),
-    "gisnet-no_info": ("gisnet", {"use_info": False}),
-    "gisnet-gcn1": ("gisnet", {"gcn_layers": 1}),
-    "gisnet-gcn3": ("gisnet", {"gcn_layers": 3}),
-    "gisnet-full_graph": ("gisnet", {"graph": "full"}),
-    "gisnet-self_graph": ("gisnet", {"graph": "self"}),  # x_info's layers without the sharing
+    "cv": ("cv", None, {}),
+    "v_lstm": ("v_lstm", None, {}),
+    "s_lstm": ("s_lstm", None, {}),
+    "cs_lstm": ("cs_lstm", None, {}),
+    "nls_lstm": ("nls_lstm", None, {}),
+    "gisnet": ("gisnet", None, {}),
+    "gisnet-no_traj": ("gisnet", None, {"model.use_traj": False}),
+    "gisnet-no_social": ("gisnet", None, {"model.social": "none"}),
+    "gisnet-no_info": ("gisnet", None, {"model.use_info": False}),
+    "gisnet-gcn1": ("gisnet", None, {"model.gcn_layers": 1}),
+    "gisnet-gcn3": ("gisnet", None, {"model.gcn_layers": 3}),
+    "gisnet-full_graph": ("gisnet", None, {"model.graph": "full"}),
+    "gisnet-self_graph": ("gisnet", None, {"model.graph": "self"}),  # x_info's layers without the sharing
     # the paper's graph: the grid's vehicles alone, with the paper's propagation; and each
-    # half of the default's change to it (docs/recipe.md, sections 25 and 26)
-    "gisnet-paper_graph": ("gisnet", {"graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}),
-    "gisnet-grid_graph": ("gisnet", {"graph_ahead_ft": 0.0}),
-    "gisnet-symmetric_graph": ("gisnet", {"gcn_norm": "symmetric"}),
-    "gisnet-autoregressive": ("gisnet", {"decoder": "autoregressive"}),
-    "gisnet-branch_norm": ("gisnet", {"branch_norm": True}),
+    # half of the default's change to it (docs/recipe.md)
+    "gisnet-paper_graph": ("gisnet", None, {"data.graph_ahead_ft": 0.0, "model.gcn_norm": "symmetric"}),
+    "gisnet-grid_graph": ("gisnet", None, {"data.graph_ahead_ft": 0.0}),
+    "gisnet-symmetric_graph": ("gisnet", None, {"model.gcn_norm": "symmetric"}),
+    "gisnet-autoregressive": ("gisnet", None, {"model.decoder": "autoregressive"}),
+    "gisnet-branch_norm": ("gisnet", None, {"model.branch_norm": True}),
     # probabilistic output: a bivariate normal per step (MSE, then NLL)
-    "gisnet-gaussian": ("gisnet", {"head": "gaussian"}),
-    "cs_lstm-gaussian": ("cs_lstm", {"head": "gaussian"}),
-    "v_lstm-gaussian": ("v_lstm", {"head": "gaussian"}),
+    "gisnet-gaussian": ("gisnet", None, {"model.head": "gaussian"}),
+    "cs_lstm-gaussian": ("cs_lstm", None, {"model.head": "gaussian"}),
+    "v_lstm-gaussian": ("v_lstm", None, {"model.head": "gaussian"}),
     # CS-LSTM(M): six maneuver-conditioned modes and the maneuver head
-    "gisnet-maneuvers": ("gisnet", {"head": "gaussian", "maneuvers": True}),
-    "cs_lstm-maneuvers": ("cs_lstm", {"head": "gaussian", "maneuvers": True}),
-    # the recipe before the schedule, the parameter average and the CV residual
-    "gisnet-paper_recipe": ("gisnet", PAPER_RECIPE),
-    "cs_lstm-paper_recipe": ("cs_lstm", PAPER_RECIPE),
-    "v_lstm-paper_recipe": ("v_lstm", PAPER_RECIPE),
+    "gisnet-maneuvers": ("gisnet", None, {"model.head": "gaussian", "model.maneuvers": True}),
+    "cs_lstm-maneuvers": ("cs_lstm", None, {"model.head": "gaussian", "model.maneuvers": True}),
+    # the paper's preset (gisnet_jax/configs/paper.py), whatever the sweep's
+    "gisnet-paper": ("gisnet", "paper", {}),
+    "cs_lstm-paper": ("cs_lstm", "paper", {}),
+    "v_lstm-paper": ("v_lstm", "paper", {}),
 }
 DEFAULT_VARIANTS = ("cv", "v_lstm", "s_lstm", "cs_lstm", "nls_lstm", "gisnet", "gisnet-no_social", "gisnet-no_info",
                     "gisnet-full_graph")
 
 
-def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), log=print,
-                 progress: bool = True, shard: tuple[int, int] | None = None) -> dict | None:
+def variant_config(variant: str, seed: int, preset: str = "default", given: dict | None = None) -> Config:
+    """The Config of one run of a sweep: the variant's preset (else the sweep's), its model, the
+    sweep's flags `given` (dotted fields), the variant's own fields on top, and the seed."""
+    model, own_preset, switches = VARIANTS[variant]
+    return resolve(own_preset or preset, model, {**(given or {}), **switches, "train.seed": seed})
+
+
+def run_ablation(workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), preset: str = "default",
+                 given: dict | None = None, init_from: str | None = None, log=print, progress: bool = True,
+                 shard: tuple[int, int] | None = None, command: str | None = None) -> dict | None:
     """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable), then
     writes ablation.json and ablation.md.
 
-    With `base.init_from`, another sweep's folder, each run but cv's starts from the
-    parameters of that sweep's run of the same variant and seed (fine-tuning).
+    `given`: the sweep's dotted config fields, for every run. With `init_from`, another sweep's
+    folder, each run but cv's starts from the parameters of that sweep's run of the same
+    variant and seed (fine-tuning).
 
     `shard` = (i, n): train only every n-th (variant, seed) pair from the i-th, for job
-    arrays; nothing is summarised (`merge_ablation` does that once every part is done)."""
+    arrays; nothing is summarised (`merge_ablation` does that once every part is done).
+    `command`: the command line, recorded in ablation.json."""
     pairs = _pairs(variants, seeds)
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
     if shard is not None:
         i, n = shard
         if not (n >= 1 and 0 <= i < n):
             raise GisnetError(f"--shard {i}/{n}: expected I/N with 0 <= I < N")
         pairs = pairs[i::n]
+    workdir = Path(workdir)
+    # every configuration first, so that one that does not resolve stops the sweep before it trains
+    runs = []
     for v, seed in pairs:
-        model, switches = VARIANTS[v]
         wd = workdir / f"{v}-seed{seed}"
-        # a sweep's --init-from is a sweep: each run starts from its namesake there
-        init = None if base.init_from is None or model == "cv" else str(Path(base.init_from) / wd.name)
-        cfg = dataclasses.replace(base, model=model, seed=seed, init_from=init, **switches)
-        if cfg.head != "gaussian":  # the NLL's weights do not concern a deterministic run (nor its name)
-            cfg = dataclasses.replace(cfg, nll_beta=0.0)
+        cfg = variant_config(v, seed, preset, given)
+        if init_from is not None and cfg.model.trainable:  # a sweep's --init-from is a sweep: each run's namesake
+            cfg = cfg.replace(init_from=str(Path(init_from) / wd.name))
+        runs.append((v, seed, wd, cfg))
+    workdir.mkdir(parents=True, exist_ok=True)
+    for v, seed, wd, cfg in runs:
         log(f"{v} seed {seed}: {wd}")
         # a finished run is reused, an interrupted one resumed, a shorter one extended
         train_and_evaluate(cfg, wd, log=log, progress=progress)
@@ -95,10 +98,11 @@ def run_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIAN
         log(f"part {shard[0]}/{shard[1]} done ({len(pairs)} runs); when every part is done: the same command with "
             "--merge instead of --shard")
         return None
-    return merge_ablation(base, workdir, variants, seeds)
+    return merge_ablation(workdir, variants, seeds, preset, given, init_from, command)
 
 
-def merge_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,)) -> dict:
+def merge_ablation(workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), preset: str = "default",
+                   given: dict | None = None, init_from: str | None = None, command: str | None = None) -> dict:
     """ablation.json and ablation.md from the finished runs of every (variant, seed) pair."""
     workdir = Path(workdir)
     runs, missing = {}, []
@@ -112,9 +116,14 @@ def merge_ablation(base: TrainConfig, workdir: str | Path, variants=DEFAULT_VARI
         raise GisnetError(f"{workdir}: no finished run for {', '.join(missing)}; run the parts that train them first")
     summary = _summarise(runs)
     first = next(iter(runs.values()))[0]
-    out = {"variants": summary, "seeds": list(seeds), "data": first["data"],
-           "budget": {"max_steps": base.max_steps, "epochs": base.epochs, "batch_size": base.batch_size},
-           "options": {**first["options"], **({"init_from": base.init_from} if base.init_from is not None else {})}}
+    train = variant_config(next(iter(runs)), seeds[0], preset, given).train
+    from gisnet_jax.training.workdir import git_commit
+
+    out = {"variants": summary, "seeds": list(seeds), "data": first["data"], "preset": preset,
+           "command": command,
+           "date": time.strftime("%Y-%m-%d"), "git_commit": git_commit(),
+           "budget": {"max_steps": train.max_steps, "epochs": train.epochs, "batch_size": train.batch_size},
+           "options": {**first["options"], **({"init_from": init_from} if init_from is not None else {})}}
     write_json(workdir / "ablation.json", out)
     write_atomic_text(workdir / "ablation.md", ablation_markdown(out))
     return out

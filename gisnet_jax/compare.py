@@ -93,7 +93,7 @@ def compare_sweeps(sweep_a: str | Path, model_a: str, sweep_b: str | Path, model
     for run in (r for pair in runs for r in pair):
         if not (run / "predictions_test.npz").exists():
             raise GisnetError(f"{run}: no predictions_test.npz; expected a finished training run")
-    config, _ = load_run_config(runs[0][0])
+    config = load_run_config(runs[0][0])
     prep, _, data_desc = load_data(config, log=lambda *a: None)
     ref_index, sums, counts = None, {"a": [], "b": []}, None
     for pair in runs:

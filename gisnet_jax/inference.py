@@ -20,7 +20,6 @@ compiles only when it opens a new bucket.
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import jax
@@ -284,22 +283,21 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene, graph_ahead_ft: float | 
 
 def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     """A predictor with the best checkpoint of a workdir (or the given checkpoint step folder)."""
-    from gisnet_jax.models.factory import config_from_dict, create_model, is_trainable
-    from gisnet_jax.training import eval_variables, init_state, make_optimizer, open_checkpoint, train_config_from_dict
+    from gisnet_jax.training import eval_variables, init_state, load_run, make_optimizer, open_checkpoint
     from gisnet_jax.training.checkpoints import find_workdir
+    from gisnet_jax.training.workdir import load_run_config, shape_batch
 
     path = Path(workdir_or_checkpoint).expanduser().absolute()
     if not path.exists():
         raise GisnetError(f"{path}: no such workdir or checkpoint")
-    saved = json.loads((find_workdir(path) / "config.json").read_text())
-    mcfg = config_from_dict(saved["model_config"])
-    model = create_model(mcfg)
-    dummy = Batch(np.zeros((1, T_HIST, 2), np.float32), np.zeros((1, T_FUT, 2), np.float32),
-                  np.zeros((1, T_FUT), bool), np.ones(1, bool), np.zeros((N_CELLS + 1, T_HIST, 2), np.float32),
-                  np.zeros(N_CELLS + 1, np.int32), np.ones(N_CELLS + 1, np.int32), np.zeros(N_CELLS + 1, bool),
-                  np.zeros(1, np.int32), np.zeros(1, np.int32))
-    tconf = train_config_from_dict(saved["config"])
-    state = init_state(model, make_optimizer(tconf), dummy, tconf.seed, tconf.ema)
-    if is_trainable(mcfg):
-        state = open_checkpoint(path, state)
-    return Predictor(model, eval_variables(state), mcfg, tconf.graph_ahead())
+    workdir = find_workdir(path)
+    if path == workdir:
+        config, model, variables, _ = load_run(workdir)
+    else:  # one checkpoint of the run
+        from gisnet_jax.models.factory import create_model
+
+        config = load_run_config(workdir)
+        model = create_model(config.model)
+        like = init_state(model, make_optimizer(config.train), shape_batch(), config.train.seed, config.train.ema)
+        variables = eval_variables(open_checkpoint(path, like)) if config.model.trainable else {}
+    return Predictor(model, variables, config.model, config.graph_ahead())

@@ -327,7 +327,7 @@ def plot_workdir(workdir: str | Path, log=print) -> list[Path]:
         if ppath.exists():
             from gisnet_jax.training import load_data, load_run_config
 
-            prep, _, _ = load_data(load_run_config(run)[0], log=lambda *a: None)
+            prep, _, _ = load_data(load_run_config(run), log=lambda *a: None)
             d = np.load(ppath)
             cv_pred, cv_rmse = _cv_on(prep, d) if res["model"] != "cv" else (None, None)
         if run == workdir:

@@ -18,7 +18,7 @@ from gisnet_jax.models import create_model, model_config
 from gisnet_jax.training import init_state
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, local_copy, make_mesh, plan_global_batches, replicate,
                                           sub_spec)
-from gisnet_jax.training.step import make_sharded_train_step
+from gisnet_jax.training.step import make_train_step
 
 STEPS, BATCH, CLIP, LR = 20, 32, 0.5, 0.05
 # x_info's fuse rows drawn, so that the graph branch enters from the first step (see
@@ -47,7 +47,7 @@ def main(port, pid, data_dir, out):
     mcfg = model_config("gisnet", **MODEL)
     tx = optimizer()
     state = replicate(init_state(create_model(mcfg), tx, make_batch(prep, plan[0][0], sub), 0, 0.995), mesh)
-    step = make_sharded_train_step(create_model(mcfg, AXIS), tx, 0.995, mesh)
+    step = make_train_step(create_model(mcfg, AXIS), tx, 0.995, mesh=mesh)
     losses = []
     for subs in plan:
         state, m = step(state, to_devices(subs))

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from gisnet_jax.compare import paired_bootstrap
-from gisnet_jax.training import TrainConfig
 
 
 def _vehicles(rng, v, seeds=3):
@@ -56,8 +55,8 @@ def test_compare_reads_two_sweeps_and_refuses_other_test_samples(synth_dir, tmp_
     from gisnet_jax.cli import run_cli
     from gisnet_jax.compare import compare_sweeps
 
-    base = TrainConfig(model="cv", data_dir=str(synth_dir), eval_batch_size=256)
-    run_ablation(base, tmp_path / "a", ["cv"], (0, 1), log=lambda *a: None, progress=False)
+    given = {"data.data_dir": str(synth_dir), "train.eval_batch_size": 256}
+    run_ablation(tmp_path / "a", ["cv"], (0, 1), given=given, log=lambda *a: None, progress=False)
     for s in (0, 1):
         src, dst = tmp_path / "a" / f"cv-seed{s}", tmp_path / "b" / f"cv-seed{s}"
         shutil.copytree(src, dst)

@@ -11,7 +11,8 @@ import pytest
 from conftest import predicted_distribution, small_batch
 from gisnet_jax.evaluate import gaussian_terms, nll_ft_to_m
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.training import TrainConfig, train_and_evaluate
+from gisnet_jax.config import make_config
+from gisnet_jax.training import train_and_evaluate
 
 
 def _params(rng, n):
@@ -78,7 +79,7 @@ def test_gaussian_head_shapes_and_padding(prepared):
 
 @pytest.mark.slow
 def test_resume_is_exact_across_the_switch_to_nll(synth_dir, tmp_path):
-    cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", mse_steps=15, batch_size=16, max_steps=30,
+    cfg = make_config(data_dir=str(synth_dir), head="gaussian", mse_steps=15, batch_size=16, max_steps=30,
                       eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
     quiet = dict(log=lambda *a: None, progress=False)
     a = train_and_evaluate(cfg, tmp_path / "a", **quiet)

@@ -2,7 +2,6 @@
 padding changes nothing, the metrics are the ones they claim to be, and a run reports,
 predicts and plots them."""
 
-import dataclasses
 import json
 
 import jax
@@ -15,7 +14,8 @@ from conftest import predicted_distribution, small_batch
 from gisnet_jax.evaluate import make_eval_step, maneuver_accuracy
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.models.gisnet import N_MODES
-from gisnet_jax.training import TrainConfig, train_and_evaluate
+from gisnet_jax.config import make_config
+from gisnet_jax.training import train_and_evaluate
 
 apply_eval = lambda model: jax.jit(lambda v, x: model.apply(v, x, train=False))
 
@@ -122,7 +122,7 @@ def test_labels_in_batches_are_the_protocols(prepared):
 def test_a_maneuver_run_reports_predicts_and_plots(synth_dir, tmp_path):
     """(Resume across the switch from MSE to NLL is tests/test_gaussian.py's; the maneuver
     heads add parameters, not loop state.)"""
-    cfg = TrainConfig(data_dir=str(synth_dir), head="gaussian", maneuvers=True, mse_steps=15, batch_size=16,
+    cfg = make_config(data_dir=str(synth_dir), head="gaussian", maneuvers=True, mse_steps=15, batch_size=16,
                       max_steps=30, eval_every=10, eval_batches=1, eval_batch_size=256, patience=100)
     train_and_evaluate(cfg, tmp_path / "a", log=lambda *a: None, progress=False)
     res = json.loads((tmp_path / "a" / "results.json").read_text())
@@ -244,17 +244,12 @@ def test_the_likeliest_branch_can_teach_its_means_alone(prepared):
     assert np.abs(out(g_full)[:, 2:] - out(g_lab)[:, 2:]).max() > 1e-4 * np.abs(out(g_lab)[:, 2:]).max()
 
 
-def test_the_likeliest_mode_default_names_new_maneuver_runs_only():
-    from gisnet_jax.models.factory import config_from_dict
-
+def test_the_likeliest_mode_is_the_default_of_maneuver_runs_only():
     assert model_config("gisnet", head="gaussian", maneuvers=True).maneuver_branches == "labelled_and_likeliest"
     # one decoder: the field is recorded as "labelled" whatever is asked, and names do not move
     assert model_config("gisnet", maneuver_branches="labelled_and_likeliest").maneuver_branches == "labelled"
-    assert TrainConfig().run_name() == "gisnet-e4c92856"  # README's default run
-    # a maneuver run at the new default cannot meet one trained on the labelled branch alone
+    assert make_config().run_name() == make_config(maneuver_branches="labelled").run_name()
+    # a maneuver run at the default is another run than one trained on the labelled branch alone
     man = dict(head="gaussian", maneuvers=True)
-    assert TrainConfig(**man).run_name() == TrainConfig(**man, maneuver_branches="labelled_and_likeliest").run_name()
-    assert TrainConfig(**man).run_name() != TrainConfig(**man, maneuver_branches="labelled").run_name()
-    # an old maneuver workdir, saved before the field existed, is rebuilt as CS-LSTM(M) trained
-    old = {k: v for k, v in dataclasses.asdict(model_config("gisnet", **man)).items() if k != "maneuver_branches"}
-    assert config_from_dict(old).maneuver_branches == "labelled"
+    assert make_config(**man).run_name() == make_config(**man, maneuver_branches="labelled_and_likeliest").run_name()
+    assert make_config(**man).run_name() != make_config(**man, maneuver_branches="labelled").run_name()

@@ -10,7 +10,8 @@ from conftest import small_batch
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.models import GCN, MODEL_NAMES, create_model, model_config
 from gisnet_jax.models.factory import is_trainable
-from gisnet_jax.training import TrainConfig, init_state, make_optimizer, make_train_step, masked_mse
+from gisnet_jax.config import TrainConfig
+from gisnet_jax.training import init_state, make_optimizer, make_train_step, masked_mse
 
 TRAINABLE = [m for m in MODEL_NAMES if m != "cv"]
 
@@ -110,17 +111,17 @@ def test_gcn_norm_is_recorded_only_where_a_star_graph_propagates():
     assert model_config("gisnet", gcn_norm="mean").gcn_norm == "mean"
     assert model_config("gisnet", gcn_norm="mean", graph="full").gcn_norm == "symmetric"  # a mean already
     assert model_config("cs_lstm", gcn_norm="mean").gcn_norm == "symmetric"  # no GCN
-    with pytest.raises(ValueError, match="GCN normalisation"):
+    with pytest.raises(ValueError, match="--model.gcn_norm: unknown value"):
         model_config("gisnet", gcn_norm="row")
     assert model_config("gisnet", gcn_readout="neighbours").gcn_readout == "neighbours"
     assert model_config("gisnet", gcn_readout="neighbours", graph="full").gcn_readout == "node"
     assert model_config("cs_lstm", gcn_readout="neighbours").gcn_readout == "node"
-    with pytest.raises(ValueError, match="GCN readout"):
+    with pytest.raises(ValueError, match="--model.gcn_readout: unknown value"):
         model_config("gisnet", gcn_readout="all")
     assert model_config("gisnet", gcn_target_encoder="neighbour").gcn_target_encoder == "neighbour"
     for name, kw in (("gisnet", {"nbr_encoder": "shared"}), ("cs_lstm", {}), ("v_lstm", {})):  # nothing to choose
         assert model_config(name, gcn_target_encoder="neighbour", **kw).gcn_target_encoder == "target"
-    with pytest.raises(ValueError, match="GCN target encoder"):
+    with pytest.raises(ValueError, match="--model.gcn_target_encoder: unknown value"):
         model_config("gisnet", gcn_target_encoder="both")
 
 
@@ -416,7 +417,7 @@ def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(n
         v_gcn3 = jax.tree.map(lambda x: x, v)
         v_gcn3["params"]["gcn"] = jax.tree.map(lambda x: 3.0 * x, v["params"]["gcn"])
         np.testing.assert_array_equal(model.apply(v, b), model.apply(v_gcn3, b))
-    tx = make_optimizer(TrainConfig(model=name, nbr_fuse_init=init, warmup_steps=1), 10)
+    tx = make_optimizer(TrainConfig(warmup_steps=1), 10)
     step, state = make_train_step(model, tx), init_state(model, tx, b, 0)
     for _ in range(3):  # the warm-up's first step has a learning rate of zero
         state, _ = step(state, b)

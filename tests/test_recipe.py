@@ -1,7 +1,6 @@
 """What the training recipe promises: the schedule's rate, the parameter average that is
 evaluated and saved, the constant-velocity residual output and the encoder's velocity input."""
 
-import dataclasses
 import json
 import math
 
@@ -12,9 +11,10 @@ import optax
 import pytest
 
 from conftest import small_batch
+from gisnet_jax.config import TrainConfig, make_config
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.training import (TrainConfig, eval_variables, init_state, learning_rate, make_optimizer,
-                              make_train_step, restore_variables, train_and_evaluate)
+from gisnet_jax.training import (eval_variables, init_state, learning_rate, make_optimizer, make_train_step,
+                                 restore_variables, train_and_evaluate)
 
 
 def test_cosine_schedule_matches_its_definition():
@@ -39,7 +39,7 @@ def test_the_optimizer_steps_with_the_scheduled_rate(prepared):
     """Adam's first update is lr * sign(grad) (to its epsilon): with warm-up it is 0 at step 0."""
     b = small_batch(prepared[0], 8)
     model = create_model(model_config("v_lstm", dropout=0.0, fuse_norm="none"))
-    for warmup, expect in ((0, TrainConfig().peak_lr()), (10, 0.0)):
+    for warmup, expect in ((0, TrainConfig().lr), (10, 0.0)):
         cfg = TrainConfig(schedule="cosine", warmup_steps=warmup, clip_norm=1e9)
         tx = make_optimizer(cfg, 100)
         state = init_state(model, tx, b, 0)
@@ -74,22 +74,22 @@ def test_ema_parameters_follow_their_definition(prepared):
 
 @pytest.mark.slow
 def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
-    cfg = TrainConfig(model="cs_lstm", data_dir=str(synth_dir), batch_size=16, max_steps=20, eval_every=10,
+    cfg = make_config(model="cs_lstm", data_dir=str(synth_dir), batch_size=16, max_steps=20, eval_every=10,
                       eval_batches=1, eval_batch_size=256, patience=100, ema=0.9, schedule="cosine",
                       warmup_steps=5)
     res = train_and_evaluate(cfg, tmp_path, log=lambda *a: None, progress=False)
     from gisnet_jax.data.batching import iterate_batches
-    from gisnet_jax.training import batch_spec, build_model, load_data
+    from gisnet_jax.training import batch_spec, load_data
 
     prep, _, _ = load_data(cfg, log=lambda *a: None)
-    _, model = build_model(cfg)
-    spec = batch_spec(prep, cfg.eval_batch_size)
+    model = create_model(cfg.model)
+    spec = batch_spec(prep, cfg.train.eval_batch_size)
     example = next(iterate_batches(prep, prep.split_indices("test")[:1], spec, shuffle=False))
     best, meta = restore_variables(tmp_path, model, cfg, example)
     # the restored "params" of the best checkpoint are the average, not the raw parameters
     from gisnet_jax.training import CheckpointStore
 
-    state = init_state(model, make_optimizer(cfg), example, cfg.seed, cfg.ema)
+    state = init_state(model, make_optimizer(cfg.train), example, cfg.train.seed, cfg.train.ema)
     with CheckpointStore(tmp_path) as store:
         raw, _ = store.restore_for_eval(state)
     jax.tree.map(np.testing.assert_array_equal, best["params"], raw.ema_params)
@@ -100,7 +100,7 @@ def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
     batch = next(iterate_batches(prep, d["sample_index"][:64], spec, shuffle=False))
     pred = np.asarray(model.apply(best, batch, train=False))[:64]
     np.testing.assert_allclose(pred, d["pred"][:64], rtol=1e-4, atol=1e-3)
-    assert json.loads((tmp_path / "config.json").read_text())["config"]["ema"] == 0.9 and res["n_test"] > 0
+    assert json.loads((tmp_path / "config.json").read_text())["config"]["train"]["ema"] == 0.9 and res["n_test"] > 0
 
 
 @pytest.mark.parametrize("output", ["cv_residual", "cv_acceleration"])
@@ -182,7 +182,7 @@ def test_unknown_recipe_values_are_refused():
     from gisnet_jax.data.errors import GisnetError
 
     with pytest.raises(GisnetError, match="valid: constant, cosine"):
-        learning_rate(dataclasses.replace(TrainConfig(), schedule="step"), 10)
+        TrainConfig(schedule="step")
 
 
 def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_them(prepared):
@@ -238,7 +238,7 @@ def test_history_noise_is_drawn_per_vehicle_in_training_only(prepared):
     run = lambda m: m.apply(v, b, train=True, rngs={"dropout": jax.random.PRNGKey(7)})
     assert np.abs(run(model) - run(plain)).max() > 1e-3
     np.testing.assert_array_equal(model.apply(v, b), plain.apply(v, b))
-    with pytest.raises(ValueError, match="history noise"):
+    with pytest.raises(ValueError, match="--model.hist_noise_ft must be 0 or more"):
         model_config("gisnet", hist_noise_ft=-1.0)
 
 
@@ -321,171 +321,6 @@ def test_step_weights_weigh_each_future_step_of_the_loss(prepared):
                                                              jax.tree.leaves(new.params))) > 1e-6
 
 
-def test_old_workdirs_keep_the_unweighted_loss_they_were_trained_with():
-    from gisnet_jax.ablation import VARIANTS
-    from gisnet_jax.training import train_config_from_dict
-
-    assert TrainConfig().step_weight_power == 2.0  # the default recipe (docs/recipe.md, section 8)
-    old = {k: v for k, v in TrainConfig().to_dict().items() if k != "step_weight_power"}
-    assert train_config_from_dict(old).step_weight_power == 0.0
-    assert VARIANTS["gisnet-paper_recipe"][1]["step_weight_power"] == 0.0
-
-
-def test_a_model_saved_before_the_encoder_input_existed_is_rebuilt_with_positions():
-    from gisnet_jax.ablation import VARIANTS
-    from gisnet_jax.models.factory import config_from_dict
-
-    # an old workdir's model, saved before the field existed, is rebuilt with positions only
-    old_model = {k: v for k, v in dataclasses.asdict(model_config("gisnet")).items() if k != "enc_input"}
-    assert config_from_dict(old_model).enc_input == "position"
-    assert VARIANTS["gisnet-paper_recipe"][1]["enc_input"] == "position"
-
-
-def test_the_relative_velocity_and_averaged_grid_defaults_name_new_runs_and_leave_v_lstm_as_it_was():
-    from gisnet_jax.ablation import VARIANTS
-
-    for name in ("gisnet", "cs_lstm"):  # docs/recipe.md, section 17
-        m = model_config(name)
-        assert (m.enc_input, m.social_norm) == ("position_relative_velocity", "occupancy")
-        # named as if both flags were given, so a new default run never meets an old one's workdir
-        given = TrainConfig(model=name, enc_input="position_relative_velocity", social_norm="occupancy")
-        assert TrainConfig(model=name).run_name() == given.run_name()
-        assert TrainConfig(model=name).run_name() != TrainConfig(model=name, social_norm="sum").run_name()
-    assert model_config("gisnet", social="none").social_norm == "sum"  # no conv windows to average
-    # a model without neighbours gets the same input either way: it resolves, and is named, as before
-    assert model_config("v_lstm").enc_input == "position_target_velocity"
-    assert model_config("v_lstm") == model_config("v_lstm", enc_input="position_target_velocity", social_norm="sum")
-    assert TrainConfig(model="v_lstm").run_name() == TrainConfig(model="v_lstm",
-                                                                 enc_input="position_target_velocity").run_name()
-    assert model_config("gisnet", social="none").enc_input == "position_relative_velocity"  # x_info sees neighbours
-    for model in ("gisnet", "cs_lstm", "v_lstm"):
-        m = model_config(model, **{k: v for k, v in VARIANTS[f"{model}-paper_recipe"][1].items()
-                                   if k in ("enc_input", "social_norm", "output", "nbr_fuse_init")})
-        assert (m.enc_input, m.social_norm) == ("position", "sum")
-
-
-def test_the_separate_neighbour_encoder_is_the_default_names_new_runs_and_leaves_v_lstm_and_cv_as_they_were(
-        tmp_path):
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.ablation import VARIANTS
-    from gisnet_jax.errors import ConfigMismatchError
-
-    for name in ("gisnet", "cs_lstm", "nls_lstm"):  # docs/recipe.md, section 23
-        assert model_config(name).nbr_encoder == "separate"
-        # named as if the flag were given, so a new default run never meets an old one's workdir
-        assert TrainConfig(model=name).run_name() == TrainConfig(model=name, nbr_encoder="separate").run_name()
-        assert TrainConfig(model=name).run_name() != TrainConfig(model=name, nbr_encoder="shared").run_name()
-    assert model_config("gisnet", social="none").nbr_encoder == "separate"  # x_info still encodes neighbours
-    # without neighbour histories there is nothing to encode: the model and its name are as before
-    for name in ("v_lstm", "cv"):
-        assert model_config(name).nbr_encoder == "shared"
-        assert model_config(name) == model_config(name, nbr_encoder="separate")
-    assert TrainConfig(model="v_lstm").run_name() == "v_lstm-e9705149"  # its name before the change
-    for model in ("gisnet", "cs_lstm"):  # the paper's recipe keeps the paper's shared encoder
-        assert VARIANTS[f"{model}-paper_recipe"][1]["nbr_encoder"] == "shared"
-    # a workdir trained at the previous default resumes with the old value given, and only so
-    was = dict(dataclasses.asdict(model_config("gisnet")), nbr_encoder="shared")
-    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": was}))
-    with pytest.raises(ConfigMismatchError, match="nbr_encoder: 'shared' there, 'separate' now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig())
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_encoder="shared")) == "resume"
-    # and a run given the flag when it was an option is the default run now
-    given = dict(dataclasses.asdict(model_config("gisnet")))
-    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig(nbr_encoder="separate").to_dict(),
-                                                      "model_config": given}))
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig()) == "resume"
-
-
-def test_a_workdir_of_the_target_velocity_default_resumes_with_both_old_values_given(tmp_path):
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.errors import ConfigMismatchError
-
-    was = dict(dataclasses.asdict(model_config("gisnet")), enc_input="position_target_velocity", social_norm="sum")
-    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": was}))
-    with pytest.raises(ConfigMismatchError, match="enc_input: 'position_target_velocity' there, "
-                                                  "'position_relative_velocity' now; social_norm: 'sum' there, "
-                                                  "'occupancy' now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig())
-    given = TrainConfig(enc_input="position_target_velocity", social_norm="sum")
-    assert wdmod.check_workdir_config(tmp_path, given) == "resume"
-
-
-def test_a_workdir_from_before_the_default_changed_resumes_with_the_old_value_given(tmp_path):
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.errors import ConfigMismatchError
-
-    old_model = dict(dataclasses.asdict(model_config("gisnet")), enc_input="position")
-    (tmp_path / "config.json").write_text(json.dumps({"config": TrainConfig().to_dict(), "model_config": old_model}))
-    with pytest.raises(ConfigMismatchError, match="enc_input: 'position' there, 'position_relative_velocity' now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig())
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position")) == "resume"
-    with pytest.raises(ConfigMismatchError, match="--enc-input: None there, 'position_velocity' now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(enc_input="position_velocity"))
-
-
-def test_the_silent_graph_branch_and_the_higher_rate_are_the_default_and_name_new_runs():
-    from gisnet_jax.ablation import VARIANTS
-    from gisnet_jax.models.factory import config_from_dict
-
-    assert TrainConfig().peak_lr() == 4e-3  # docs/recipe.md, section 13
-    # one default for every head since the NLL checkpoint rule (section 14)
-    assert TrainConfig(head="gaussian").peak_lr() == 4e-3 and TrainConfig(head="gaussian", lr=3e-3).peak_lr() == 3e-3
-    assert TrainConfig().run_name() == TrainConfig(lr=4e-3).run_name() != TrainConfig(lr=1e-3).run_name()
-    assert model_config("gisnet").nbr_fuse_init == "zero_info"  # section 12
-    # without x_info there is nothing to silence: recorded as the plain init, names unmoved by it
-    for name in ("cs_lstm", "v_lstm", "cv"):
-        assert model_config(name).nbr_fuse_init == "lecun"
-        assert model_config(name, nbr_fuse_init="zero_info") == model_config(name)
-    assert TrainConfig().run_name() == TrainConfig(nbr_fuse_init="zero_info").run_name()
-    assert TrainConfig().run_name() != TrainConfig(nbr_fuse_init="lecun").run_name()
-    # an old workdir's model, saved before the field existed, is rebuilt with the plain init
-    old_model = {k: v for k, v in dataclasses.asdict(model_config("gisnet")).items() if k != "nbr_fuse_init"}
-    assert config_from_dict(old_model).nbr_fuse_init == "lecun"
-    paper = VARIANTS["gisnet-paper_recipe"][1]
-    assert paper["lr"] == 1e-3 and paper["nbr_fuse_init"] == "lecun" and paper["schedule"] == "constant"
-
-
-def test_a_workdir_whose_switch_became_the_default_resumes_without_it(tmp_path):
-    """A run given --nbr-fuse-init zero_info before that was the default is the run that the
-    plain command now names: the same model, so it resumes; another model is still refused."""
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.errors import ConfigMismatchError
-
-    given = TrainConfig(nbr_fuse_init="zero_info")
-    (tmp_path / "config.json").write_text(json.dumps({"config": given.to_dict(),
-                                                      "model_config": dataclasses.asdict(model_config("gisnet"))}))
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig()) == "resume"
-    assert wdmod.check_workdir_config(tmp_path, given) == "resume"
-    with pytest.raises(ConfigMismatchError, match="--nbr-fuse-init: 'zero_info' there, 'lecun' now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(nbr_fuse_init="lecun"))
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig(lr=4e-3)) == "resume"  # the default's rate, given
-    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(lr=1e-3))
-
-
-def test_a_gaussian_run_from_before_its_rate_rose_is_not_resumed_at_the_new_rate(tmp_path):
-    """A Gaussian head's workdir saved with no rate of its own and no recorded peak_lr ran at
-    1e-3: the plain command (now 4e-3) is refused, --lr 1e-3 resumes it; a run saved now
-    records its rate, so the plain command resumes it."""
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.errors import ConfigMismatchError
-    from gisnet_jax.training.config import build_model
-
-    plain = TrainConfig(head="gaussian")
-    mcfg = dataclasses.asdict(build_model(plain)[0])
-    (tmp_path / "config.json").write_text(json.dumps({"config": plain.to_dict(), "model_config": mcfg}))
-    with pytest.raises(ConfigMismatchError, match="--lr: 0.001 there, 0.004 now"):
-        wdmod.check_workdir_config(tmp_path, plain)
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig(head="gaussian", lr=1e-3)) == "resume"
-    from gisnet_jax.data.batching import BatchSpec
-
-    wdmod.write_run_config(tmp_path, plain, build_model(plain)[0], "test data", BatchSpec(8, 64))
-    assert json.loads((tmp_path / "config.json").read_text())["peak_lr"] == 4e-3
-    assert wdmod.check_workdir_config(tmp_path, plain) == "resume"
-    with pytest.raises(ConfigMismatchError, match="--lr: 0.004 there, 0.001 now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(head="gaussian", lr=1e-3))
-
-
 @pytest.mark.slow
 def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path):
     """--init-from: the new run's step 0 holds the source's best (averaged) parameters; with a
@@ -494,53 +329,53 @@ def test_a_run_started_from_another_starts_at_its_parameters(synth_dir, tmp_path
     from gisnet_jax.ablation import run_ablation
     from gisnet_jax.data.batching import iterate_batches
     from gisnet_jax.errors import GisnetError
-    from gisnet_jax.training import batch_spec, build_model, load_data
+    from gisnet_jax.training import batch_spec, load_data
     from gisnet_jax.training.workdir import initial_variables
 
     quiet = dict(log=lambda *a: None, progress=False)
-    tiny = TrainConfig(data_dir=str(synth_dir), batch_size=16, max_steps=6, eval_every=6, eval_batches=1,
-                       eval_batch_size=256, patience=100)
-    run_ablation(tiny, tmp_path / "a", ["cs_lstm"], [0], **quiet)
-    frozen = dataclasses.replace(tiny, lr=0.0, schedule="constant", warmup_steps=0, ema=0.0,
-                                 init_from=str(tmp_path / "a"))
-    res = run_ablation(frozen, tmp_path / "b", ["cv", "cs_lstm"], [0], **quiet)
+    tiny = {"data.data_dir": str(synth_dir), "train.batch_size": 16, "train.max_steps": 6, "train.eval_every": 6,
+            "train.eval_batches": 1, "train.eval_batch_size": 256, "train.patience": 100}
+    run_ablation(tmp_path / "a", ["cs_lstm"], [0], given=tiny, **quiet)
+    frozen = {**tiny, "train.lr": 0.0, "train.schedule": "constant", "train.warmup_steps": 0, "train.ema": 0.0}
+    res = run_ablation(tmp_path / "b", ["cv", "cs_lstm"], [0], given=frozen, init_from=str(tmp_path / "a"), **quiet)
     assert res["options"]["init_from"] == str(tmp_path / "a")
-    saved = lambda v: json.loads((tmp_path / "b" / f"{v}-seed0" / "config.json").read_text())["config"]["init_from"]
+    saved = lambda v: json.loads((tmp_path / "b" / f"{v}-seed0" / "config.json").read_text())["config"]["train"][
+        "init_from"]
     source_dir = str(tmp_path / "a" / "cs_lstm-seed0")
     assert saved("cv") is None and saved("cs_lstm") == source_dir
 
-    cfg = dataclasses.replace(tiny, model="cs_lstm")
+    cfg = make_config(model="cs_lstm", **tiny)
     prep, _, _ = load_data(cfg, log=lambda *a: None)
-    mcfg, model = build_model(cfg)
+    mcfg, model = cfg.model, create_model(cfg.model)
     example = next(iterate_batches(prep, prep.split_indices("test")[:1], batch_spec(prep, 256), shuffle=False))
     source, _ = restore_variables(tmp_path / "a" / "cs_lstm-seed0", model, cfg, example)
-    started, _ = restore_variables(tmp_path / "b" / "cs_lstm-seed0", model, frozen, example)
+    started, _ = restore_variables(tmp_path / "b" / "cs_lstm-seed0", model, make_config(model="cs_lstm", **frozen),
+                                   example)
     jax.tree.map(np.testing.assert_array_equal, started["params"], source["params"])
-    fresh = init_state(model, make_optimizer(cfg), example, cfg.seed)  # the control: not the seed's own start
+    fresh = init_state(model, make_optimizer(cfg.train), example, cfg.train.seed)  # the control: not the seed's own start
     assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(fresh.params),
                                                         jax.tree.leaves(source["params"])))
 
     # a source whose options differ where no shape does is taken, and what differs is said
-    taken, changed = initial_variables(source_dir, model_config("cs_lstm", dropout=0.3), source, example)
+    taken, changed = initial_variables(source_dir, model_config("cs_lstm", dropout=0.3), source)
     assert changed == "dropout: 0.1 there, 0.3 here"
     jax.tree.map(np.testing.assert_array_equal, taken["params"], source["params"])
-    other = dataclasses.replace(tiny, model="v_lstm", init_from=source_dir)
+    other = make_config(model="v_lstm", init_from=source_dir, **tiny)
     with pytest.raises(GisnetError, match=r"--init-from .*cs_lstm-seed0: its model's parameters do not fit .*social"):
         train_and_evaluate(other, tmp_path / "c", **quiet)
     assert not (tmp_path / "c").exists()
     with pytest.raises(GisnetError, match="cv has no parameters"):
-        TrainConfig(model="cv", init_from=source_dir)
+        make_config(model="cv", init_from=source_dir)
     with pytest.raises(GisnetError, match="no config.json"):
-        initial_variables(str(tmp_path / "nowhere"), mcfg, source, example)
+        initial_variables(str(tmp_path / "nowhere"), mcfg, source)
     with pytest.raises(GisnetError, match="a run of cv, which has no parameters"):
-        initial_variables(str(tmp_path / "b" / "cv-seed0"), mcfg, source, example)
+        initial_variables(str(tmp_path / "b" / "cv-seed0"), mcfg, source)
 
 
 def test_val_average_geometric_picks_the_best_checkpoint_by_the_geometric_mean():
     """With --val-average geometric a 1% gain at 1 s counts as much as a 1% gain at 5 s: the
     real slice's gisnet seed 1 (docs/recipe.md, section 21) had the lower plain mean at step
     1,050, the default's pick, and the lower geometric mean at step 1,500, better at 1-3 s."""
-    from gisnet_jax.training import train_config_from_dict
     from gisnet_jax.training.loop import _criterion, _judge, geometric_mean
 
     evals = {1050: [0.6627, 1.7001, 3.0917, 4.8304, 6.8808], 1500: [0.6614, 1.6964, 3.0906, 4.8339, 6.8844]}
@@ -554,75 +389,33 @@ def test_val_average_geometric_picks_the_best_checkpoint_by_the_geometric_mean()
     assert picked == {"rmse_geomean": 1500, "rmse": 1050}
     assert best == {"rmse_geomean": pytest.approx(geometric_mean(evals[1500])),
                     "rmse": pytest.approx(np.mean(evals[1050]))}
-    # the default, and old workdirs saved before the option, keep the plain mean and their names
-    assert TrainConfig().val_average == "arithmetic"
-    old = {k: v for k, v in TrainConfig().to_dict().items() if k != "val_average"}
-    assert train_config_from_dict(old) == TrainConfig()
-    assert TrainConfig().run_name() == TrainConfig(val_average="arithmetic").run_name()
-    assert TrainConfig().run_name() != TrainConfig(val_average="geometric").run_name()
+    # the default keeps the plain mean; the other is another run
+    assert make_config().train.val_average == "arithmetic"
+    assert make_config().run_name() == make_config(val_average="arithmetic").run_name()
+    assert make_config().run_name() != make_config(val_average="geometric").run_name()
     from gisnet_jax.data.errors import GisnetError
 
-    with pytest.raises(GisnetError, match="valid: geometric, arithmetic"):
-        TrainConfig(val_average="median")
+    with pytest.raises(GisnetError, match="--train.val_average: unknown value 'median'; valid: geometric, arithmetic"):
+        make_config(val_average="median")
 
 
-def test_the_graph_beyond_the_grid_with_the_mean_is_the_default_for_x_info_and_old_workdirs_resume(tmp_path):
-    """docs/recipe.md, sections 25 and 26: a model with x_info reaches 200 ft ahead of the grid and
-    its star graph propagates as a mean. A gisnet workdir saved before (no graph_ahead_ft in its
-    config, the paper's propagation in its model config) is the paper's graph, which
-    --graph-ahead 0 --gcn-norm symmetric resumes and the plain command refuses; the new default
-    has a name of its own; cs_lstm, v_lstm and cv keep theirs and never get the reach."""
+def test_the_budget_is_left_out_of_the_run_name_so_a_larger_one_extends_the_run(tmp_path):
+    """The default budget is 2,500 steps (docs/recipe.md). The run name leaves the budget out,
+    so a finished shorter run is the plain command's run, extended; a smaller budget than
+    the workdir's is refused."""
     import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.ablation import PAPER_RECIPE, VARIANTS
+    from gisnet_jax.data.batching import BatchSpec
     from gisnet_jax.errors import ConfigMismatchError
 
-    assert TrainConfig().graph_ahead() == 200.0 and TrainConfig(graph_ahead_ft=300).graph_ahead() == 300.0
-    assert TrainConfig(graph_ahead_ft=0.0).graph_ahead() is None and TrainConfig(graph_ahead_ft=None).graph_ahead() is None
-    assert model_config("gisnet").gcn_norm == "mean"
-    assert model_config("gisnet", graph="self").gcn_norm == model_config("cs_lstm").gcn_norm == "symmetric"
-    names = {TrainConfig(**kw).run_name() for kw in ({}, dict(graph_ahead_ft=0.0), dict(gcn_norm="symmetric"),
-                                                     dict(graph_ahead_ft=0.0, gcn_norm="symmetric"))}
-    assert len(names) == 4  # each half of the change is another run
-    assert TrainConfig(gcn_norm="mean").run_name() == TrainConfig().run_name()
-    assert VARIANTS["gisnet-paper_graph"][1] == {"graph_ahead_ft": 0.0, "gcn_norm": "symmetric"}
-    assert VARIANTS["gisnet-grid_graph"][1] == {"graph_ahead_ft": 0.0}
-    assert VARIANTS["gisnet-symmetric_graph"][1] == {"gcn_norm": "symmetric"}
-    assert PAPER_RECIPE["graph_ahead_ft"] == 0.0 and PAPER_RECIPE["gcn_norm"] == "symmetric"
-
-    old = {k: v for k, v in TrainConfig().to_dict().items() if k != "graph_ahead_ft"}
-    old_model = {**dataclasses.asdict(model_config("gisnet")), "gcn_norm": "symmetric"}
-    (tmp_path / "config.json").write_text(json.dumps({"config": old, "model_config": old_model}))
-    with pytest.raises(ConfigMismatchError, match="--graph-ahead: 0.0 there, 200.0 now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig())
-    with pytest.raises(ConfigMismatchError, match="gcn_norm"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(graph_ahead_ft=0.0))
-    assert wdmod.check_workdir_config(tmp_path, TrainConfig(graph_ahead_ft=0.0, gcn_norm="symmetric")) == "resume"
-    for name in ("cs_lstm", "v_lstm", "cv"):  # the reach is nothing to them, given or not
-        assert TrainConfig(model=name).graph_ahead() is None
-        old = {k: v for k, v in TrainConfig(model=name).to_dict().items() if k != "graph_ahead_ft"}
-        (tmp_path / "config.json").write_text(json.dumps({"config": old,
-                                                          "model_config": dataclasses.asdict(model_config(name))}))
-        assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name)) == "resume"
-        assert wdmod.check_workdir_config(tmp_path, TrainConfig(model=name, graph_ahead_ft=300.0)) == "resume"
-
-
-def test_the_default_budget_is_2500_steps_and_a_run_of_the_old_budget_is_extended(tmp_path):
-    """2,500 steps since docs/recipe.md, section 27 (1,500 before). The run name leaves the
-    budget out, so a finished 1,500-step default run is the plain command's run, extended;
-    a smaller budget than the workdir's is refused."""
-    import gisnet_jax.training.workdir as wdmod
-    from gisnet_jax.errors import ConfigMismatchError
-
-    cfg = TrainConfig()
-    assert cfg.max_steps == 2500 and cfg.epochs is None
-    assert cfg.run_name() == TrainConfig(max_steps=1500).run_name()
+    cfg = make_config()
+    assert cfg.train.max_steps == 2500 and cfg.train.epochs is None
+    assert cfg.run_name() == make_config(max_steps=1500).run_name()
     # the cosine schedule of a default run ends at its last step, at 1% of the peak
-    lr = learning_rate(cfg, cfg.max_steps)
-    assert float(lr(cfg.max_steps)) == pytest.approx(0.01 * 4e-3) and float(lr(1500)) > 0.3 * 4e-3
-    old = TrainConfig(max_steps=1500)
-    (tmp_path / "config.json").write_text(json.dumps({"config": old.to_dict(),
-                                                      "model_config": dataclasses.asdict(model_config("gisnet"))}))
+    lr = learning_rate(cfg.train, cfg.train.max_steps)
+    assert float(lr(cfg.train.max_steps)) == pytest.approx(0.01 * 4e-3) and float(lr(1500)) > 0.3 * 4e-3
+    old = make_config(max_steps=1500)
+    wdmod.write_run_config(tmp_path, old, "test data", BatchSpec(8, 64))
     assert wdmod.check_workdir_config(tmp_path, cfg) == "extend"
     assert wdmod.check_workdir_config(tmp_path, old) == "resume"
     with pytest.raises(ConfigMismatchError, match="--max-steps: 1500 there, 1000 now"):
-        wdmod.check_workdir_config(tmp_path, TrainConfig(max_steps=1000))
+        wdmod.check_workdir_config(tmp_path, make_config(max_steps=1000))

@@ -9,12 +9,12 @@ import numpy as np
 import optax
 import pytest
 
+from gisnet_jax.config import TrainConfig, make_config
 from gisnet_jax.data.batching import epoch_order, make_batch
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.training import TrainConfig, init_state, make_train_step
+from gisnet_jax.training import init_state, make_train_step
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, concat_batches, make_mesh, plan_global_batches,
                                           replicate, sub_spec)
-from gisnet_jax.training.step import make_sharded_train_step
 
 needs_two = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 CPU devices (tests/conftest.py makes them)")
 
@@ -60,7 +60,7 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
     state = init_state(model, tx, one(plan[0]), 0, cfg.ema)
     step1 = make_train_step(model, tx, cfg.ema, **loss_kw)
-    step2 = make_sharded_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh, **loss_kw)
+    step2 = make_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh=mesh, **loss_kw)
     s1, s2 = state, replicate(jax.tree.map(jnp.copy, state), mesh)
     clipped = 0
     for subs in plan:
@@ -136,9 +136,9 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     float-level differences of tiny gradients into whole steps), so the run trains an earlier
     default's model (the target's velocity alone, summed windows, one shared encoder), whose
     drift stays within those bounds; resuming does not depend on the model."""
-    from gisnet_jax.training import TrainConfig, train_and_evaluate
+    from gisnet_jax.training import train_and_evaluate
 
-    cfg = TrainConfig(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
+    cfg = make_config(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
                       eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3,
                       enc_input="position_target_velocity", social_norm="sum", nbr_encoder="shared")
     quiet = dict(log=lambda *a: None, progress=False)

@@ -12,14 +12,15 @@ import pytest
 from conftest import small_batch
 from gisnet_jax.inference import PredictorInputError, load_predictor
 from gisnet_jax.errors import ConfigMismatchError, TrainingDivergedError
-from gisnet_jax.training import TrainConfig, evaluate_workdir, train_and_evaluate, train_config_from_dict
+from gisnet_jax.config import Config, make_config
+from gisnet_jax.training import evaluate_workdir, train_and_evaluate
 
 
 def tiny(synth_dir, **kw):
     base = dict(model="gisnet", data_dir=str(synth_dir), batch_size=16, max_steps=30, eval_every=10,
                 eval_batches=1, eval_batch_size=256, patience=100)
     base.update(kw)
-    return TrainConfig(**base)
+    return make_config(**base)
 
 
 @pytest.fixture(scope="module")
@@ -29,12 +30,13 @@ def run_a(synth_dir, tmp_path_factory):
     return wd, res
 
 
-def test_outputs_of_a_run(run_a):
+def test_outputs_of_a_run(run_a, synth_dir):
     wd, res = run_a
     for f in ("config.json", "metrics.jsonl", "results.json", "rmse_table.md", "predictions_test.npz"):
         assert (wd / f).exists(), f
     cfg = json.loads((wd / "config.json").read_text())
-    assert train_config_from_dict(cfg["config"]).peak_lr() == 4e-3 and "jax" in cfg["versions"] and "flax" in cfg["versions"]
+    assert Config.from_dict(cfg["config"]) == tiny(synth_dir) and cfg["schema_version"] >= 1
+    assert "jax" in cfg["versions"] and "flax" in cfg["versions"]
     saved = json.loads((wd / "results.json").read_text())
     assert saved["model"] == "gisnet" and saved["split"] == "test" and saved["horizons_s"] == [1, 2, 3, 4, 5]
     assert len(saved["rmse_m"]) == 5 and saved["n_test"] > 0 and "options" in saved and saved["data"]
@@ -155,7 +157,7 @@ def test_a_run_that_fails_before_training_leaves_no_workdir(tmp_path):
     bad.write_text("1 2 3\n")
     wd = tmp_path / "run"
     with pytest.raises(NGSIMFormatError):
-        train_and_evaluate(TrainConfig(data_dir=str(bad)), wd, log=lambda *a: None, progress=False)
+        train_and_evaluate(make_config(data_dir=str(bad)), wd, log=lambda *a: None, progress=False)
     assert not wd.exists()
     r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", "--data-dir", str(bad), "--no-progress"],
                        capture_output=True, text=True, cwd=tmp_path)
@@ -164,12 +166,13 @@ def test_a_run_that_fails_before_training_leaves_no_workdir(tmp_path):
 
 
 def test_default_workdir_follows_the_options():
-    from experiments.train_ngsim import build_parser, config_from_args
+    from experiments.train_ngsim import build_parser
+    from gisnet_jax.cli import config_from_args
 
     name = lambda *argv: config_from_args(build_parser().parse_args(list(argv))).run_name()
     assert name() == name() and name().startswith("gisnet-")
     assert name("--seed", "1") != name() and name("--model", "cs_lstm").startswith("cs_lstm-")
-    assert name("--ema", "0") != name()
+    assert name("--train.ema", "0") != name()
     assert name("--max-steps", "3000") == name()  # a larger budget extends the same run
 
 
@@ -182,7 +185,7 @@ def test_a_larger_budget_extends_a_finished_run(synth_dir, tmp_path):
     assert any("extending the run" in str(m) for m in logs) and any("resuming from step 20" in str(m) for m in logs)
     assert short["train_steps"] == 20 and longer["train_steps"] == 40
     saved = json.loads((wd / "config.json").read_text())
-    assert saved["config"]["max_steps"] == 40
+    assert saved["config"]["train"]["max_steps"] == 40
     assert saved["extended"][0]["from"]["max_steps"] == 20 and saved["extended"][0]["to"]["max_steps"] == 40
     assert json.loads((wd / saved["extended"][0]["previous_results"]).read_text()) == short
     steps = [json.loads(x)["step"] for x in (wd / "metrics.jsonl").read_text().splitlines()]
@@ -198,9 +201,10 @@ def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
         train_and_evaluate(cfg, wd, log=lambda *a: None, progress=False)
     assert "last good checkpoint" in str(e.value)
     # every checkpoint left behind restores to finite parameters
-    from gisnet_jax.training import restore_variables, build_model
+    from gisnet_jax.models import create_model
+    from gisnet_jax.training import restore_variables
 
-    _, model = build_model(cfg)
+    model = create_model(cfg.model)
     import jax
 
     variables, meta = restore_variables(wd, model, cfg, small_batch(_prep(synth_dir), 16), "latest")
@@ -254,18 +258,6 @@ def test_predictor_matches_training_forward_pass_and_checks_input(run_a, synth_d
         pred.predict_scene(h, side, np.array([2, 5, 30, 33]))
 
 
-def test_help_documents_every_flag():
-    r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", "--help"], capture_output=True, text=True)
-    assert r.returncode == 0
-    for flag in ("--data-dir", "--workdir", "--model", "--max-steps", "--epochs", "--batch-size", "--lr", "--seed",
-                 "--eval-every", "--x-traj", "--x-social", "--x-info", "--gcn-layers", "--gcn-width", "--graph",
-                 "--decoder", "--schedule", "--warmup-steps", "--weight-decay", "--ema", "--output", "--fuse-norm",
-                 "--branch-norm", "--enc-input", "--eval-batches", "--neighbours", "--nbr-dropout", "--gcn-cell-embed",
-                 "--augment", "--social-norm", "--gcn-norm",
-                 "--head", "--maneuvers", "--mse-steps"):
-        assert flag in r.stdout, flag
-
-
 def test_plots_of_a_run(run_a, monkeypatch):
     from gisnet_jax.data.errors import GisnetError
     from gisnet_jax.plots import plot_workdir
@@ -287,16 +279,17 @@ def test_ablation_sweep_writes_tables(synth_dir, tmp_path):
     from gisnet_jax.ablation import merge_ablation, run_ablation
     from gisnet_jax.errors import GisnetError
 
-    base = tiny(synth_dir, max_steps=10, eval_every=10)
-    sweep = dict(variants=["cv", "gisnet-no_info"], seeds=(0, 1))
-    assert run_ablation(base, tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(0, 2)) is None
+    given = {"data.data_dir": str(synth_dir), "train.batch_size": 16, "train.max_steps": 10, "train.eval_every": 10,
+             "train.eval_batches": 1, "train.eval_batch_size": 256, "train.patience": 100}
+    sweep = dict(variants=["cv", "gisnet-no_info"], seeds=(0, 1), given=given)
+    assert run_ablation(tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(0, 2)) is None
     with pytest.raises(GisnetError, match="no finished run for cv-seed1, gisnet-no_info-seed1"):
-        merge_ablation(base, tmp_path, **sweep)
-    run_ablation(base, tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(1, 2))
-    merged = merge_ablation(base, tmp_path, **sweep)
+        merge_ablation(tmp_path, **sweep)
+    run_ablation(tmp_path, **sweep, log=lambda *a: None, progress=False, shard=(1, 2))
+    merged = merge_ablation(tmp_path, **sweep)
     merged_json = json.loads((tmp_path / "ablation.json").read_text())
     logs = []
-    res = run_ablation(base, tmp_path, **sweep, log=logs.append, progress=False)
+    res = run_ablation(tmp_path, **sweep, log=logs.append, progress=False)
     assert sum("reusing" in str(m) for m in logs) == 4, logs  # nothing trained again
     assert json.loads((tmp_path / "ablation.json").read_text()) == merged_json
     assert merged == res
@@ -483,7 +476,7 @@ def test_graph_ahead_runs_end_to_end_and_its_predictor_takes_those_vehicles(synt
 
     with pytest.raises(GisnetError, match="more than the grid's 90 ft"):
         tiny(synth_dir, graph_ahead_ft=60.0)
-    with pytest.raises(GisnetError, match="no cell for --gcn-cell-embed"):
+    with pytest.raises(GisnetError, match="no cell for --model.gcn_cell_embed"):
         tiny(synth_dir, graph_ahead_ft=200.0, gcn_cell_embed=True)
     cfg = tiny(synth_dir, nbr_fuse_init="lecun")  # the default reach, 200 ft
     assert cfg.protocol().graph_ahead_ft == 200.0

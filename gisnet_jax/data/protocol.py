@@ -27,7 +27,6 @@ T_HIST = 16  # history points: 3 s at 5 Hz, the last one at t
 T_FUT = 25  # future points: 5 s at 5 Hz
 STEP = 2  # downsampling 10 Hz -> 5 Hz
 HIST_FRAMES = (T_HIST - 1) * STEP  # 30
-FUT_FRAMES = T_FUT * STEP  # 50
 GRID_ROWS, GRID_COLS = 13, 3
 N_CELLS = GRID_ROWS * GRID_COLS
 AHEAD_CELL = N_CELLS  # the "cell" of a vehicle ahead of the grid (graph_ahead_ft): no cell of the grid

@@ -37,7 +37,6 @@ RAW_COLUMN_NAMES = ("Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Lo
                     "Following", "Space_Headway", "Time_Headway")
 _RAW_USE = {"Vehicle_ID": 0, "Frame_ID": 1, "Local_X": 4, "Local_Y": 5, "Lane_ID": 13, "Time_Headway": 17}
 MAX_LANE = 9  # US-101 has lanes 1-8 (6 auxiliary, 7 on-ramp, 8 off-ramp), I-80 1-7
-_DATA_SUFFIXES = (".txt", ".csv", ".txt.gz", ".csv.gz", ".gz", ".zip")
 
 # (start hhmm) -> (dataset id, location, period label)
 _KNOWN_PERIODS = {

@@ -6,215 +6,40 @@
     target + neighbours -> star-graph GCN -> x_info
     [x_traj, x_social, x_info] -> Dense, batch norm, LeakyReLU, dropout -> LSTM decoder -> 25 x (x, y)
 
+`TrajectoryModel.__call__` reads as the figure: augment (training only) -> encode -> social
+-> graph -> fuse -> decode, each a function of this file but the graph (graph.py).
+
 Every branch can be switched off for ablations; the baselines are configurations of the
-same module (see `gisnet_jax.models.factory`).
+same module (`gisnet_jax.config.MODELS`), and `ModelConfig` (in `gisnet_jax.config`) holds
+every switch.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from gisnet_jax.config import ModelConfig
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
 from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
-from gisnet_jax.models.graph import GCN, GCN_NORMS, GCN_READOUTS, GRAPHS, N_CELLS
+from gisnet_jax.models.graph import GCN, N_CELLS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
-from gisnet_jax.models.social import (GRID_COLS, GRID_ROWS, SOCIAL_NORMS, ConvSocial, FCSocial, NonLocalAttention,
-                                     social_grid)
+from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial, NonLocalAttention, social_grid
 
 Array = jax.Array
 # a neighbour's cell N_CELLS (the protocol's AHEAD_CELL) is a vehicle ahead of the grid, which
 # the graph branch sees and the social branches do not
 
-__all__ = ["ModelConfig", "TrajectoryModel", "N_LAT", "N_LON", "N_MODES", "maneuver_classes", "mode_codes",
-           "mirror_batch", "mirror_output", "MANEUVER_BRANCHES", "NBR_ENCODERS",
-           "GCN_TARGET_ENCODERS"]
+__all__ = ["TrajectoryModel", "augment", "encode", "social", "fuse", "decode", "N_LAT", "N_LON", "N_MODES",
+           "maneuver_classes", "mode_codes", "mirror_batch", "mirror_output"]
 
-SOCIAL_KINDS = ("none", "conv", "fc", "attention")
-OUTPUT_KINDS = ("displacement", "position", "cv_residual", "cv_acceleration")
 CV_OUTPUTS = ("cv_residual", "cv_acceleration")  # the outputs that correct the CV extrapolation
-ENC_INPUTS = ("position", "position_velocity", "position_relative_velocity", "position_target_velocity")
-FUSE_NORMS = ("batch", "layer", "none")
-HEADS = ("deterministic", "gaussian")
-AUGMENTS = ("none", "mirror")
-NBR_FUSE_INITS = ("lecun", "zero", "zero_info")
-NBR_ENCODERS = ("shared", "separate")
-GCN_TARGET_ENCODERS = ("target", "neighbour")
-MANEUVER_BRANCHES = ("labelled", "labelled_and_likeliest", "labelled_and_likeliest_mean")
 # maneuvers (CS-LSTM(M)): lateral keep, left, right; longitudinal normal, braking. Mode
 # m = N_LAT * lon + lat, as CS-LSTM orders its six decoder branches
 N_LAT, N_LON = 3, 2
 N_MODES = N_LAT * N_LON
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Sizes and switches of a model. Defaults: GISNet as in the paper, CS-LSTM's sizes."""
-
-    name: str = "gisnet"
-    use_traj: bool = True  # x_traj: the target's own encoding
-    social: str = "conv"  # x_social: "none", "conv" (CS-LSTM), "fc" (S-LSTM), "attention" (NLS-LSTM)
-    use_info: bool = True  # x_info: the GCN branch
-    gcn_layers: int = 2
-    gcn_width: int = 64
-    graph: str = "star"  # "star" (paper), "full" or "self" (no edges: a control; see graph.GRAPHS)
-    gcn_cell_embed: bool = False  # the GCN's nodes also carry an embedding of their grid cell (not in the paper)
-    # the star graph's propagation: "mean" (default; D^-1 (A+I), not in the paper: each node
-    # averages itself and its neighbours, so x_info does not grow with the number of vehicles
-    # around; docs/recipe.md, sections 18, 25 and 26) or "symmetric" (the paper's
-    # D^-1/2 (A+I) D^-1/2). Without the star graph's GCN it is "symmetric", recorded so
-    gcn_norm: str = "mean"
-    # the star graph's output at the target, x_info: "node" (the paper's: the last layer sums
-    # its own features and its neighbours'); not in the paper: "neighbours" (its self loop left
-    # out of that sum, so that x_info is what reaches the target from its neighbours alone, zero
-    # without them, as an empty grid gives x_social a constant) or "node_with_neighbours" (the
-    # paper's where the target has a neighbour, zero where it has none). See
-    # graph.GCN_READOUTS. Without the star graph's GCN it is "node"
-    gcn_readout: str = "node"
-    decoder: str = "repeat"  # "repeat" or "autoregressive"
-    emb_dim: int = 32
-    enc_dim: int = 64
-    dyn_dim: int = 32
-    dec_dim: int = 128
-    fuse_dim: int = 128  # Dense projection of [x_traj, x_social, x_info] before batch norm (0: none)
-    dropout: float = 0.1
-    # fixed rescaling of positions into and out of the network (lateral, longitudinal), ft;
-    # keeps activations and outputs of order one, no learned parameters
-    pos_scale_ft: tuple = (10.0, 100.0)
-    # "cv_residual" (default): the decoder emits per-step displacements whose sums correct the
-    # constant-velocity Kalman filter's extrapolation of the history (a zero output is the CV
-    # baseline); "displacement" (the paper's form): the summed displacements are the positions
-    # (a constant output is constant velocity); "position": positions directly;
-    # "cv_acceleration" (not in the paper; docs/recipe.md, section 15): the decoder emits per-step
-    # velocity changes, summed twice into the correction of the CV extrapolation, so that a
-    # correction grows with the horizon as an acceleration's does
-    output: str = "cv_residual"
-    # encoder input per history point: "position" (the paper's (x, y)), "position_velocity"
-    # (x, y and the finite-difference velocity, scaled like the positions) or
-    # "position_relative_velocity" (default; not in the paper: the same, but a neighbour's velocity
-    # relative to its target's; docs/recipe.md, section 17) or "position_target_velocity" (the
-    # velocity of the target only, zeros for neighbours; section 9). A model that sees no
-    # neighbour gets the same input from both, recorded as "position_target_velocity"
-    enc_input: str = "position_relative_velocity"
-    # normalisation of the fused encoding: "batch" (paper), "layer" or "none"; each branch can
-    # also be layer-normalised before the concatenation so that no branch drowns the others
-    fuse_norm: str = "batch"
-    branch_norm: bool = False
-    # initial fuse-layer weights of the neighbour branches: "zero_info" (default): those of
-    # x_info start at zero, so that gisnet starts as cs_lstm (docs/recipe.md, section 12);
-    # "zero": those of x_social and x_info, so that a model starts as its x_traj part alone
-    # (v_lstm); "lecun": flax's default, as every other layer (the paper's). The silent
-    # branches enter as they learn. Without x_info, "zero_info" is "lecun" and recorded so
-    nbr_fuse_init: str = "zero_info"
-    # the LSTM that encodes the neighbours' histories: "separate" (default; not in the paper;
-    # docs/recipe.md, sections 20, 22 and 23): one of their own, of the same size, so that
-    # x_traj's encoder is trained by the target's own path alone, as in v_lstm; or "shared"
-    # (the paper's) with the target's. Without neighbour branches it is "shared", recorded so
-    nbr_encoder: str = "separate"
-    # with the separate neighbour encoder, the LSTM that encodes the target's own node of the
-    # graph: "target" (default): the target's encoder, whose encoding is also x_traj's;
-    # "neighbour" (not in the paper): the neighbours' encoder, so that every node of the graph
-    # lies in one representation space, as the paper's shared LSTM intends, while x_traj keeps
-    # an encoder of its own. With the shared encoder, or without the GCN, it is "target", recorded so
-    gcn_target_encoder: str = "target"
-    # "deterministic": one (x, y) per step; "gaussian": a bivariate normal per step,
-    # (mu_x, mu_y, sigma_x, sigma_y, rho) with sigma > 0 and |rho| < 1 by construction
-    head: str = "deterministic"
-    # CS-LSTM(M): a maneuver head (3 lateral, 2 longitudinal classes) from the fused encoding
-    # and a decoder conditioned on the maneuver's one-hot codes; needs the Gaussian head
-    maneuvers: bool = False
-    # with maneuvers, the decoder branches that training feeds: "labelled" (CS-LSTM(M)): the
-    # labelled maneuver's alone; "labelled_and_likeliest" (default): also the branch that
-    # evaluation would pick (the most likely mode under the head's current probabilities)
-    # where that is another, so that a branch learns the samples it will be chosen for;
-    # "labelled_and_likeliest_mean": the same, but that branch's sigma and rho take no
-    # gradient from those samples (its means learn them, its ellipses do not). Not in
-    # CS-LSTM (README, Models). Without maneuvers the one decoder learns every sample, which
-    # is recorded as "labelled"
-    maneuver_branches: str = "labelled_and_likeliest"
-    # in training, each neighbour is hidden from the social and graph branches with this
-    # probability (a regulariser: the scene context cannot be memorised as a whole); the draw
-    # depends on the sample and the cell, not on where the batch put the neighbour
-    nbr_dropout: float = 0.0
-    # "mirror": in training, each scene is seen as its mirror image (lateral axis and grid
-    # columns flipped, left and right lane changes swapped) with probability 1/2, and the
-    # prediction is mirrored back, so the loss is unchanged; not in the paper. "none": off
-    augment: str = "none"
-    # in training, Gaussian noise of this standard deviation (ft) is added to every history
-    # point of the target and of its neighbours (each coordinate; the future is left as it
-    # is), so that no pathway can lean on the exact last positions; not in the paper. 0: off
-    hist_noise_ft: float = 0.0
-    # the social conv's windows: "occupancy" (default; a partial convolution that averages over
-    # the occupied cells, so dense scenes stay in the range of sparse ones; not in the paper;
-    # docs/recipe.md, section 17) or "sum" (CS-LSTM). Without the conv grid it is "sum", recorded so
-    social_norm: str = "occupancy"
-
-    def __post_init__(self):
-        if self.social not in SOCIAL_KINDS:
-            raise ValueError(f"unknown social branch {self.social!r}; valid: {', '.join(SOCIAL_KINDS)}")
-        if self.graph not in GRAPHS:
-            raise ValueError(f"unknown graph {self.graph!r}; valid: {', '.join(GRAPHS)}")
-        if self.decoder not in ("repeat", "autoregressive"):
-            raise ValueError(f"unknown decoder {self.decoder!r}; valid: repeat, autoregressive")
-        if self.output not in OUTPUT_KINDS:
-            raise ValueError(f"unknown output {self.output!r}; valid: {', '.join(OUTPUT_KINDS)}")
-        if self.enc_input not in ENC_INPUTS:
-            raise ValueError(f"unknown encoder input {self.enc_input!r}; valid: {', '.join(ENC_INPUTS)}")
-        if self.head not in HEADS:
-            raise ValueError(f"unknown head {self.head!r}; valid: {', '.join(HEADS)}")
-        if self.fuse_norm not in FUSE_NORMS:
-            raise ValueError(f"unknown fuse normalisation {self.fuse_norm!r}; valid: {', '.join(FUSE_NORMS)}")
-        if self.nbr_fuse_init not in NBR_FUSE_INITS:
-            raise ValueError(f"unknown neighbour fuse init {self.nbr_fuse_init!r}; valid: {', '.join(NBR_FUSE_INITS)}")
-        if self.nbr_encoder not in NBR_ENCODERS:
-            raise ValueError(f"unknown neighbour encoder {self.nbr_encoder!r}; valid: {', '.join(NBR_ENCODERS)}")
-        if self.gcn_readout not in GCN_READOUTS:
-            raise ValueError(f"unknown GCN readout {self.gcn_readout!r}; valid: {', '.join(GCN_READOUTS)}")
-        if self.gcn_target_encoder not in GCN_TARGET_ENCODERS:
-            raise ValueError(f"unknown GCN target encoder {self.gcn_target_encoder!r}; valid: "
-                             f"{', '.join(GCN_TARGET_ENCODERS)}")
-        if self.nbr_fuse_init != "lecun" and not self.fuse_dim:
-            raise ValueError("a zero neighbour fuse init needs the fuse layer (fuse_dim > 0)")
-        if self.augment not in AUGMENTS:
-            raise ValueError(f"unknown augmentation {self.augment!r}; valid: {', '.join(AUGMENTS)}")
-        if self.social_norm not in SOCIAL_NORMS:
-            raise ValueError(f"unknown social normalisation {self.social_norm!r}; valid: {', '.join(SOCIAL_NORMS)}")
-        if self.gcn_norm not in GCN_NORMS:
-            raise ValueError(f"unknown GCN normalisation {self.gcn_norm!r}; valid: {', '.join(GCN_NORMS)}")
-        if not self.hist_noise_ft >= 0.0:
-            raise ValueError(f"history noise {self.hist_noise_ft} ft must be >= 0")
-        if not 0.0 <= self.nbr_dropout < 1.0:
-            raise ValueError(f"neighbour dropout {self.nbr_dropout} must be in [0, 1)")
-        if self.maneuver_branches not in MANEUVER_BRANCHES:
-            raise ValueError(f"unknown maneuver branches {self.maneuver_branches!r}; valid: "
-                             f"{', '.join(MANEUVER_BRANCHES)}")
-        if self.nbr_fuse_init == "zero_info" and (not self.use_info or self.name == "cv"):  # nothing to silence
-            object.__setattr__(self, "nbr_fuse_init", "lecun")
-        if self.enc_input == "position_relative_velocity" and not self.needs_neighbours:  # no neighbour rows
-            object.__setattr__(self, "enc_input", "position_target_velocity")
-        if not self.needs_neighbours or self.name == "cv":  # no neighbour histories to encode
-            object.__setattr__(self, "nbr_encoder", "shared")
-        if self.nbr_encoder == "shared" or not self.use_info:  # one encoder, or no graph: nothing to choose
-            object.__setattr__(self, "gcn_target_encoder", "target")
-        if self.social != "conv":  # no conv windows to average
-            object.__setattr__(self, "social_norm", "sum")
-        if not self.use_info or self.graph != "star" or self.name == "cv":  # no star-graph propagation to normalise
-            object.__setattr__(self, "gcn_norm", "symmetric")
-            object.__setattr__(self, "gcn_readout", "node")
-        if not self.maneuvers:  # one decoder: nothing to choose, and run names stay as they were
-            object.__setattr__(self, "maneuver_branches", "labelled")
-        if self.maneuvers and self.head != "gaussian":
-            raise ValueError("maneuvers need the Gaussian head (--head gaussian)")
-        if not (self.use_traj or self.social != "none" or self.use_info):
-            raise ValueError("at least one of x_traj, x_social and x_info must be on")
-
-    @property
-    def needs_neighbours(self) -> bool:
-        return self.social != "none" or self.use_info
 
 
 def maneuver_classes(mode):
@@ -247,116 +72,145 @@ class TrajectoryModel(nn.Module):
     @nn.compact
     def __call__(self, batch, train: bool = False) -> Array:
         cfg = self.config
-        b = batch.hist.shape[0]
-        if train and cfg.nbr_dropout > 0 and cfg.needs_neighbours:
-            batch = batch._replace(nbr_mask=batch.nbr_mask & neighbour_keep(self.make_rng("dropout"), batch,
-                                                                            cfg.nbr_dropout))
-        if train and cfg.hist_noise_ft > 0:
-            batch = noisy_histories(self.make_rng("dropout"), batch, cfg.hist_noise_ft)
-        flip = None
-        if train and cfg.augment == "mirror":
-            flip = mirror_draw(self.make_rng("dropout"), batch)
-            batch = mirror_batch(batch, flip)
+        batch, flip = augment(self, batch, train)
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
-        encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
-        if cfg.needs_neighbours:
-            inp = encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input, batch.nbr_scene)
-            if cfg.nbr_encoder == "separate":
-                target_enc = encoder(inp[:b])
-                nbr_encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")
-                if cfg.gcn_target_encoder == "neighbour":  # the targets' graph nodes in the same pass
-                    enc = nbr_encoder(inp)
-                    gcn_target_enc, nbr_enc = enc[:b], enc[b:]
-                else:
-                    nbr_enc = nbr_encoder(inp[b:])
-            else:  # one pass of the shared LSTM over targets and the neighbour budget together
-                enc = encoder(inp)
-                target_enc, nbr_enc = enc[:b], enc[b:]
-        else:
-            target_enc, nbr_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input)), None
-        if cfg.gcn_target_encoder != "neighbour":
-            gcn_target_enc = target_enc
-        feats = []
-        if cfg.use_traj:
-            feats.append(leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc)))
-        if cfg.social != "none":  # vehicles ahead of the grid (AHEAD_CELL) are the graph's only
-            in_grid = batch.nbr_mask & (batch.nbr_cell < N_CELLS)
-            grid_cell = jnp.minimum(batch.nbr_cell, N_CELLS - 1)
-        if cfg.social in ("conv", "fc"):
-            grid = social_grid(nbr_enc, grid_cell, batch.nbr_scene, in_grid, b)
-            if cfg.social == "fc":
-                feats.append(FCSocial(name="social")(grid))
-            elif cfg.social_norm == "sum":
-                feats.append(ConvSocial(name="social")(grid))
-            else:
-                ones = jnp.ones((nbr_enc.shape[0], 1), nbr_enc.dtype)
-                occupied = social_grid(ones, grid_cell, batch.nbr_scene, in_grid, b)
-                feats.append(ConvSocial(norm=cfg.social_norm, name="social")(grid, occupied))
-        elif cfg.social == "attention":
-            feats.append(NonLocalAttention(name="social")(target_enc, nbr_enc, grid_cell, batch.nbr_scene, in_grid))
+        target_enc, nbr_enc, gcn_target_enc = encode(cfg, batch, scale)
+        feats = [leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc))] if cfg.use_traj else []
+        feats += social(cfg, batch, target_enc, nbr_enc)
         if cfg.use_info:
             gcn = GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, cfg.gcn_readout,
                       name="gcn")
             feats.append(gcn(
                 gcn_target_enc, nbr_enc, batch.sample_mask, batch.nbr_scene, batch.nbr_mask, batch.nbr_cell))
-        if cfg.branch_norm:
-            feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
-        x = jnp.concatenate(feats, axis=-1)
-        if cfg.fuse_dim:
-            init = nn.initializers.lecun_normal()
-            silent = 0  # the last rows of the kernel, those of the branches that start at zero
-            if cfg.nbr_fuse_init == "zero":  # x_social and x_info: every branch after x_traj
-                silent = x.shape[-1] - (feats[0].shape[-1] if cfg.use_traj else 0)
-            elif cfg.nbr_fuse_init == "zero_info" and cfg.use_info:  # x_info, the last branch
-                silent = feats[-1].shape[-1]
-            if silent:
-                init = _zero_rows_after(init, x.shape[-1] - silent)
-            # a linear projection of the fused encoding, normalised, then the activation:
-            # normalising raw branch outputs (many near-constant LeakyReLU units) made the
-            # running statistics of eval mode drift far from the batch statistics of training
-            x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
-        if cfg.fuse_norm == "batch":
-            x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=self.axis_name, name="bn")(
-                x, batch.sample_mask)
-        elif cfg.fuse_norm == "layer":
-            x = nn.LayerNorm(epsilon=1e-3, name="ln")(x)
-        if cfg.fuse_dim:
-            x = leaky_relu(x)
-        if cfg.dropout > 0:
-            x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=self.axis_name, name="Dropout_0")(x)
-        gaussian = cfg.head == "gaussian"
-        decoder = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")
-        cv = ConstantVelocityKF(steps=25)(batch) if cfg.output in CV_OUTPUTS else None
-        future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
-        if not cfg.maneuvers:
-            return mirror_output(future(decoder(x), cv), flip)
-        lat_logp = jax.nn.log_softmax(nn.Dense(N_LAT, name="lat_head")(x))
-        lon_logp = jax.nn.log_softmax(nn.Dense(N_LON, name="lon_head")(x))
-        codes = mode_codes(x.dtype)
-        if train:  # the labelled maneuver's branch, as CS-LSTM trains
-            extra = {}
-            if cfg.maneuver_branches == "labelled":
-                pred = future(decoder(x, codes[batch.maneuver]), cv)
-            else:  # and the most likely mode's, in one decoder pass; the choice takes no gradient
-                likeliest = (jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)).astype(batch.maneuver.dtype)
-                twice = lambda a: None if a is None else jnp.concatenate([a, a])
-                both = future(decoder(twice(x), codes[jnp.concatenate([batch.maneuver, likeliest])]), twice(cv))
-                pred, other = both[:b], both[b:]
-                if cfg.maneuver_branches == "labelled_and_likeliest_mean":  # its means alone learn from it
-                    other = jnp.concatenate([other[..., :2], jax.lax.stop_gradient(other[..., 2:])], axis=-1)
-                extra = {"pred_likeliest": mirror_output(other, flip), "likeliest_differs": likeliest != batch.maneuver}
-            if flip is not None:  # back to the scene as it was: left and right lane changes swap back
-                pred, lat_logp = mirror_output(pred, flip), jnp.where(flip[:, None], lat_logp[:, _MIRROR_LAT],
-                                                                          lat_logp)
-            return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp, **extra}
-        # every branch: the six modes stacked along the batch axis, mode-major
-        rep = lambda a: None if a is None else jnp.tile(a, (N_MODES,) + (1,) * (a.ndim - 1))
-        modes = future(decoder(rep(x), jnp.repeat(codes, b, axis=0)), rep(cv))
-        modes = jnp.swapaxes(modes.reshape((N_MODES, b) + modes.shape[1:]), 0, 1)  # [B, 6, 25, 5]
-        mode_logp = (lon_logp[:, :, None] + lat_logp[:, None, :]).reshape(b, N_MODES)
-        best = jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)
-        pred = jnp.take_along_axis(modes, best[:, None, None, None], axis=1)[:, 0]
-        return {"pred": pred, "modes": modes, "mode_logp": mode_logp, "lat_logp": lat_logp, "lon_logp": lon_logp}
+        x = fuse(cfg, feats, batch, train, self.axis_name)
+        return decode(cfg, x, batch, scale, train, flip)
+
+
+def augment(module: nn.Module, batch, train: bool):
+    """The training augmentations (neighbour dropout, history noise, the mirror image), each
+    drawn from the module's "dropout" rng; (batch, flip): `flip` [B] marks the mirrored scenes
+    (None without the mirror)."""
+    cfg = module.config
+    if not train:
+        return batch, None
+    if cfg.nbr_dropout > 0 and cfg.needs_neighbours:
+        batch = batch._replace(nbr_mask=batch.nbr_mask & neighbour_keep(module.make_rng("dropout"), batch,
+                                                                        cfg.nbr_dropout))
+    if cfg.hist_noise_ft > 0:
+        batch = noisy_histories(module.make_rng("dropout"), batch, cfg.hist_noise_ft)
+    flip = None
+    if cfg.augment == "mirror":
+        flip = mirror_draw(module.make_rng("dropout"), batch)
+        batch = mirror_batch(batch, flip)
+    return batch, flip
+
+
+def encode(cfg: ModelConfig, batch, scale: Array):
+    """The encoder LSTM(s): (the targets' encodings [B, enc], the neighbour slots' [N, enc] or
+    None, the encodings of the targets' own graph nodes [B, enc])."""
+    b = batch.hist.shape[0]
+    encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="encoder")
+    if not cfg.needs_neighbours:
+        target_enc = encoder(encoder_input(batch.hist, scale, cfg.enc_input))
+        return target_enc, None, target_enc
+    inp = encoder_input(jnp.concatenate([batch.hist, batch.nbr_hist]), scale, cfg.enc_input, batch.nbr_scene)
+    if cfg.nbr_encoder == "shared":  # one pass of the shared LSTM over targets and the neighbour budget together
+        enc = encoder(inp)
+        return enc[:b], enc[b:], enc[:b]
+    target_enc = encoder(inp[:b])
+    nbr_encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")
+    if cfg.gcn_target_encoder == "neighbour":  # the targets' graph nodes in the same pass
+        enc = nbr_encoder(inp)
+        return target_enc, enc[b:], enc[:b]
+    return target_enc, nbr_encoder(inp[b:]), target_enc
+
+
+def social(cfg: ModelConfig, batch, target_enc: Array, nbr_enc: Array | None) -> list:
+    """[x_social] from the 13 x 3 grid (conv or fc) or by attention; [] without a social branch.
+    The vehicles ahead of the grid (AHEAD_CELL) are the graph's only."""
+    if cfg.social == "none":
+        return []
+    b = batch.hist.shape[0]
+    in_grid = batch.nbr_mask & (batch.nbr_cell < N_CELLS)
+    grid_cell = jnp.minimum(batch.nbr_cell, N_CELLS - 1)
+    if cfg.social == "attention":
+        return [NonLocalAttention(name="social")(target_enc, nbr_enc, grid_cell, batch.nbr_scene, in_grid)]
+    grid = social_grid(nbr_enc, grid_cell, batch.nbr_scene, in_grid, b)
+    if cfg.social == "fc":
+        return [FCSocial(name="social")(grid)]
+    if cfg.social_norm == "sum":
+        return [ConvSocial(name="social")(grid)]
+    ones = jnp.ones((nbr_enc.shape[0], 1), nbr_enc.dtype)
+    occupied = social_grid(ones, grid_cell, batch.nbr_scene, in_grid, b)
+    return [ConvSocial(norm=cfg.social_norm, name="social")(grid, occupied)]
+
+
+def fuse(cfg: ModelConfig, feats: list, batch, train: bool, axis_name: str | None) -> Array:
+    """[x_traj, x_social, x_info] -> (branch norms) -> Dense -> batch norm -> LeakyReLU -> dropout."""
+    if cfg.branch_norm:
+        feats = [nn.LayerNorm(epsilon=1e-3, name=f"branch_norm{i}")(f) for i, f in enumerate(feats)]
+    x = jnp.concatenate(feats, axis=-1)
+    if cfg.fuse_dim:
+        init = nn.initializers.lecun_normal()
+        silent = 0  # the last rows of the kernel, those of the branches that start at zero
+        if cfg.nbr_fuse_init == "zero":  # x_social and x_info: every branch after x_traj
+            silent = x.shape[-1] - (feats[0].shape[-1] if cfg.use_traj else 0)
+        elif cfg.nbr_fuse_init == "zero_info" and cfg.use_info:  # x_info, the last branch
+            silent = feats[-1].shape[-1]
+        if silent:
+            init = _zero_rows_after(init, x.shape[-1] - silent)
+        # a linear projection of the fused encoding, normalised, then the activation:
+        # normalising raw branch outputs (many near-constant LeakyReLU units) made the
+        # running statistics of eval mode drift far from the batch statistics of training
+        x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
+    if cfg.fuse_norm == "batch":
+        x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=axis_name, name="bn")(
+            x, batch.sample_mask)
+    elif cfg.fuse_norm == "layer":
+        x = nn.LayerNorm(epsilon=1e-3, name="ln")(x)
+    if cfg.fuse_dim:
+        x = leaky_relu(x)
+    if cfg.dropout > 0:
+        x = SlotDropout(cfg.dropout, deterministic=not train, axis_name=axis_name, name="Dropout_0")(x)
+    return x
+
+
+def decode(cfg: ModelConfig, x: Array, batch, scale: Array, train: bool, flip: Array | None):
+    """The LSTM decoder and the output head: the future [B, 25, 2 or 5] in feet (mirrored back
+    where `flip`), or with maneuvers the dict of TrajectoryModel's docstring."""
+    b = x.shape[0]
+    gaussian = cfg.head == "gaussian"
+    decoder = Decoder(cfg.dec_dim, 25, cfg.decoder, out_dim=5 if gaussian else 2, name="decoder")
+    cv = ConstantVelocityKF(steps=25)(batch) if cfg.output in CV_OUTPUTS else None
+    future = lambda raw, cv: decoder_future(raw, cv, scale, cfg)
+    if not cfg.maneuvers:
+        return mirror_output(future(decoder(x), cv), flip)
+    lat_logp = jax.nn.log_softmax(nn.Dense(N_LAT, name="lat_head")(x))
+    lon_logp = jax.nn.log_softmax(nn.Dense(N_LON, name="lon_head")(x))
+    codes = mode_codes(x.dtype)
+    if train:  # the labelled maneuver's branch, as CS-LSTM trains
+        extra = {}
+        if cfg.maneuver_branches == "labelled":
+            pred = future(decoder(x, codes[batch.maneuver]), cv)
+        else:  # and the most likely mode's, in one decoder pass; the choice takes no gradient
+            likeliest = (jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)).astype(batch.maneuver.dtype)
+            twice = lambda a: None if a is None else jnp.concatenate([a, a])
+            both = future(decoder(twice(x), codes[jnp.concatenate([batch.maneuver, likeliest])]), twice(cv))
+            pred, other = both[:b], both[b:]
+            if cfg.maneuver_branches == "labelled_and_likeliest_mean":  # its means alone learn from it
+                other = jnp.concatenate([other[..., :2], jax.lax.stop_gradient(other[..., 2:])], axis=-1)
+            extra = {"pred_likeliest": mirror_output(other, flip), "likeliest_differs": likeliest != batch.maneuver}
+        if flip is not None:  # back to the scene as it was: left and right lane changes swap back
+            pred, lat_logp = mirror_output(pred, flip), jnp.where(flip[:, None], lat_logp[:, _MIRROR_LAT], lat_logp)
+        return {"pred": pred, "lat_logp": lat_logp, "lon_logp": lon_logp, **extra}
+    # every branch: the six modes stacked along the batch axis, mode-major
+    rep = lambda a: None if a is None else jnp.tile(a, (N_MODES,) + (1,) * (a.ndim - 1))
+    modes = future(decoder(rep(x), jnp.repeat(codes, b, axis=0)), rep(cv))
+    modes = jnp.swapaxes(modes.reshape((N_MODES, b) + modes.shape[1:]), 0, 1)  # [B, 6, 25, 5]
+    mode_logp = (lon_logp[:, :, None] + lat_logp[:, None, :]).reshape(b, N_MODES)
+    best = jnp.argmax(lon_logp, -1) * N_LAT + jnp.argmax(lat_logp, -1)
+    pred = jnp.take_along_axis(modes, best[:, None, None, None], axis=1)[:, 0]
+    return {"pred": pred, "modes": modes, "mode_logp": mode_logp, "lat_logp": lat_logp, "lon_logp": lon_logp}
 
 
 def _zero_rows_after(init, rows: int):

@@ -25,26 +25,13 @@ import jax.numpy as jnp
 import flax.linen as nn
 import jraph
 
+from gisnet_jax.config import GCN_NORMS, GCN_READOUTS, GRAPHS
 from gisnet_jax.models.social import GRID_COLS, GRID_ROWS
 
 Array = jax.Array
 N_CELLS = GRID_ROWS * GRID_COLS
 
-GCN_NORMS = ("symmetric", "mean")
-# the scene graph: "star" (the paper's), "full" (every vehicle of a scene joined to every other),
-# or "self" (no edges, Â = I: every vehicle a graph of its own, so x_info is the GCN's layers
-# applied to the target's encoding alone; a control for what the graph branch adds by its
-# weights without sharing anything)
-GRAPHS = ("star", "full", "self")
-# the target's output, x_info: "node" (the paper's: the last layer sums itself and its
-# neighbours, as every layer does); not in the paper: "neighbours": the target's own self loop
-# left out of the last layer's sum (its weight in the degrees kept), so that x_info holds what
-# reaches the target from its neighbours alone and is zero without them; "node_with_neighbours":
-# the paper's output where the target has a neighbour, zero where it has none (a graph of one
-# vehicle shares nothing, and its output would be a second path for the target's own encoding)
-GCN_READOUTS = ("node", "neighbours", "node_with_neighbours")
-
-__all__ = ["GRAPHS", "GCN_NORMS", "GCN_READOUTS", "StarGraph", "star_graph", "gcn_propagate",
+__all__ = ["StarGraph", "star_graph", "gcn_propagate",
            "fully_connected_propagate", "GCN"]
 
 

@@ -13,14 +13,14 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from gisnet_jax.config import SOCIAL_NORMS
 from gisnet_jax.models.encoder import leaky_relu
 
 Array = jax.Array
 
-__all__ = ["social_grid", "ConvSocial", "PartialConv", "FCSocial", "NonLocalAttention", "SOCIAL_NORMS"]
+__all__ = ["social_grid", "ConvSocial", "PartialConv", "FCSocial", "NonLocalAttention"]
 
 GRID_ROWS, GRID_COLS = 13, 3
-SOCIAL_NORMS = ("sum", "occupancy")
 
 
 def social_grid(nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Array, n_scenes: int) -> Array:

@@ -13,7 +13,6 @@ through this module.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -36,17 +35,8 @@ def _restore(mgr: ocp.CheckpointManager, step: int, like: TrainState) -> tuple[T
     """The state (shapes, dtypes and shardings of `like`) and meta saved at `step`."""
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=getattr(x, "sharding", None)),
                             like)
-    restore = lambda target: mgr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
-    try:
-        r = restore(abstract)
-    except ValueError as e:
-        # checkpoints written before the parameter average existed hold no ema_params
-        if "ema_params" not in str(e) or jax.tree.leaves(abstract.ema_params):
-            raise
-        r = restore({f.name: getattr(abstract, f.name) for f in dataclasses.fields(TrainState)
-                     if f.name != "ema_params"})
-        r = {"state": TrainState(ema_params={}, **r["state"]), "meta": r["meta"]}
+    r = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
+                                                 meta=ocp.args.JsonRestore()))
     return r["state"], r["meta"]
 
 

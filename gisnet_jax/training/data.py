@@ -9,7 +9,7 @@ from pathlib import Path
 from gisnet_jax.data.batching import BatchSpec, nbr_budget
 from gisnet_jax.data.cache import prepare
 from gisnet_jax.data.synthetic import make_synthetic
-from gisnet_jax.training.config import TrainConfig
+from gisnet_jax.config import Config
 
 __all__ = ["default_cache_root", "load_data", "batch_spec"]
 
@@ -18,22 +18,23 @@ def default_cache_root() -> Path:
     return Path(os.environ.get("GISNET_CACHE", Path.home() / ".cache" / "gisnet_jax"))
 
 
-def load_data(config: TrainConfig, log=print):
-    """Prepared data of the run: `config.data_dir`, or the synthetic default (generated once)."""
-    if config.data_dir:
-        src = Path(config.data_dir).expanduser()
+def load_data(config: Config, log=print):
+    """Prepared data of the run: `config.data.data_dir`, or the synthetic default (generated once)."""
+    data = config.data
+    if data.data_dir:
+        src = Path(data.data_dir).expanduser()
         tag = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:8]  # same-named folders stay apart
         cache = default_cache_root() / "prepared" / f"{src.resolve().name or 'data'}-{tag}"
         data_desc = str(src)
     else:
-        tag = f"synthetic-us101-{config.synthetic_minutes:g}min-seed{config.synthetic_seed}"
+        tag = f"synthetic-us101-{data.synthetic_minutes:g}min-seed{data.synthetic_seed}"
         src = default_cache_root() / tag / "raw"
         if not (src / "trajectories-0750am-0805am.txt").exists():
-            log(f"generating the synthetic default ({config.synthetic_minutes:g} simulated minutes) into {src}")
-            make_synthetic(src, minutes=config.synthetic_minutes, seed=config.synthetic_seed)
+            log(f"generating the synthetic default ({data.synthetic_minutes:g} simulated minutes) into {src}")
+            make_synthetic(src, minutes=data.synthetic_minutes, seed=data.synthetic_seed)
         cache = src.parent / "prepared"
-        data_desc = f"synthetic US-101-like traffic ({config.synthetic_minutes:g} min, seed {config.synthetic_seed})"
-    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.batch_size, log=log)
+        data_desc = f"synthetic US-101-like traffic ({data.synthetic_minutes:g} min, seed {data.synthetic_seed})"
+    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.train.batch_size, log=log)
     return prep, manifest, data_desc
 
 

@@ -29,14 +29,14 @@ from gisnet_jax.errors import GisnetError, TrainingDivergedError
 from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_to_m, rmse_table_md
 from gisnet_jax.interrupts import raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
-from gisnet_jax.models.factory import create_model, is_trainable
+from gisnet_jax.config import Config
+from gisnet_jax.models.factory import create_model
 from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint
-from gisnet_jax.training.config import TrainConfig, build_model
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
                                           plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
-                                      make_sharded_train_step, make_train_step, start_from, step_weights)
+                                      make_train_step, start_from, step_weights)
 from gisnet_jax.training.workdir import (check_workdir_config, initial_variables, record_extension, result_record,
                                          truncate_metrics, write_run_config)
 
@@ -49,7 +49,7 @@ LOG_EVERY = 25  # steps between loss summaries in metrics.jsonl
 class Run:
     """What stays fixed while a run trains."""
 
-    config: TrainConfig
+    config: Config
     model: Any
     tx: Any
     prep: Prepared
@@ -65,7 +65,7 @@ class Run:
     primary: bool = True  # this process writes the run's files (process 0)
 
 
-def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, progress: bool = True,
+def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress: bool = True,
                        on_step=None, devices: int | None = None) -> dict:
     """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict.
 
@@ -81,43 +81,44 @@ def train_and_evaluate(config: TrainConfig, workdir: str | Path, log=print, prog
             "trains it further; a new --workdir trains anew)")
         return json.loads((workdir / "results.json").read_text())
     log({"new": "workdir:", "resume": "resuming the run in", "extend": "extending the run in"}[mode] + f" {workdir}")
-    mcfg, model = build_model(config)
+    mcfg, tc = config.model, config.train
+    model = create_model(mcfg)
     prep, data_desc = _load_data_once(config, log)
-    spec, eval_spec = sub_spec(prep, config.batch_size, config.batch_shards), batch_spec(prep, config.eval_batch_size)
-    mesh = _mesh(config, spec, devices)
+    spec, eval_spec = sub_spec(prep, tc.batch_size, tc.batch_shards), batch_spec(prep, tc.eval_batch_size)
+    mesh = _mesh(tc.batch_shards, spec, devices)
     primary = jax.process_index() == 0
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     if len(train_idx) == 0 or len(test_idx) == 0:
         raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
-    total = total_steps(config, len(plan_global_batches(prep.nbr_counts(), epoch_order(train_idx, config.seed, 0, True),
-                                                        spec, config.batch_shards)))
-    tx = make_optimizer(config, total)
-    example = next(iterate_batches(prep, train_idx[: config.batch_size], spec, shuffle=False))
-    state = init_state(model, tx, example, config.seed, config.ema)
-    if config.init_from is not None and (mode == "new" or not has_checkpoint(workdir)):
-        variables, changed = initial_variables(config.init_from, mcfg, eval_variables(state), example)
+    total = total_steps(tc, len(plan_global_batches(prep.nbr_counts(), epoch_order(train_idx, tc.seed, 0, True),
+                                                    spec, tc.batch_shards)))
+    tx = make_optimizer(tc, total)
+    example = next(iterate_batches(prep, train_idx[: tc.batch_size], spec, shuffle=False))
+    state = init_state(model, tx, example, tc.seed, tc.ema)
+    if tc.init_from is not None and (mode == "new" or not has_checkpoint(workdir)):
+        variables, changed = initial_variables(tc.init_from, mcfg, eval_variables(state))
         state = start_from(state, variables, tx)
-        log(f"starting from the parameters of {config.init_from}" + (f" (a model with other options: {changed})"
+        log(f"starting from the parameters of {tc.init_from}" + (f" (a model with other options: {changed})"
                                                                      if changed else ""))
     # the workdir is made only once the data and the starting parameters are known to be usable
     if mode == "new" and primary:
-        write_run_config(workdir, config, mcfg, data_desc, spec)
+        write_run_config(workdir, config, data_desc, spec)
     if mode == "extend" and primary:
         record_extension(workdir, config)
     _barrier("workdir")
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
-    shape = (f"batch {spec.batch_size}, neighbour budget {spec.nbr_budget}" if config.batch_shards == 1 else
-             f"batch {config.batch_size} = {config.batch_shards} x ({spec.batch_size} scenes, {spec.nbr_budget} "
+    shape = (f"batch {spec.batch_size}, neighbour budget {spec.nbr_budget}" if tc.batch_shards == 1 else
+             f"batch {tc.batch_size} = {tc.batch_shards} x ({spec.batch_size} scenes, {spec.nbr_budget} "
              "neighbour slots)")
-    log(f"model {config.model} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
+    log(f"model {mcfg.name} ({n_params:,} parameters); {len(train_idx):,} train / {len(val_idx):,} val / "
         f"{len(test_idx):,} test samples; {shape}" + (f"; on {mesh.size} devices" if mesh is not None else ""))
-    val_sub = np.sort(epoch_order(val_idx, config.seed, 1_000_003, True)[: config.eval_batches * config.eval_batch_size])
-    with CheckpointStore(workdir, config.keep_checkpoints) as store:
+    val_sub = np.sort(epoch_order(val_idx, tc.seed, 1_000_003, True)[: tc.eval_batches * tc.eval_batch_size])
+    with CheckpointStore(workdir, tc.keep_checkpoints) as store:
         run = Run(config, model, tx, prep, spec, eval_spec, train_idx, val_sub, total, store,
                   workdir / "metrics.jsonl", log, mesh, primary)
         meta = {"best_step": None}
         trained = 0
-        if is_trainable(mcfg):
+        if mcfg.trainable:
             state, meta = _resume(run, replicate(state, mesh), mode)
             state, meta = train_loop(run, state, meta, progress, on_step)
             trained = int(local_copy(state.step))  # before the best checkpoint replaces the state
@@ -144,7 +145,7 @@ def _write_results(workdir: Path, res: dict, results: dict, data_desc: str) -> N
     write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, results["options"]))
 
 
-def _mesh(config: TrainConfig, sub: BatchSpec, devices: int | None):
+def _mesh(batch_shards: int, sub: BatchSpec, devices: int | None):
     """The device mesh of the run (None: one device, no sharding)."""
     n = devices or (jax.device_count() if jax.process_count() > 1 else 1)
     if n == 1:
@@ -152,11 +153,11 @@ def _mesh(config: TrainConfig, sub: BatchSpec, devices: int | None):
     if n != jax.device_count():
         raise GisnetError(f"--devices {n}: this run sees {jax.device_count()} devices ({jax.local_device_count()} "
                           f"in each of {jax.process_count()} processes)")
-    device_spec(sub, config.batch_shards, n)  # checks that the shards can be shared out
+    device_spec(sub, batch_shards, n)  # checks that the shards can be shared out
     return make_mesh()
 
 
-def _load_data_once(config: TrainConfig, log):
+def _load_data_once(config: Config, log):
     """The run's prepared data; with several processes, process 0 prepares the cache while the
     others wait for it, then they read it."""
     first = jax.process_index() == 0
@@ -175,7 +176,8 @@ def _barrier(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-def total_steps(config: TrainConfig, n_batches_epoch: int) -> int:
+def total_steps(config, n_batches_epoch: int) -> int:
+    """The step a run ends at: `config.max_steps` (a TrainConfig), or its epochs' batches."""
     if config.max_steps is not None:
         return int(config.max_steps)
     return max(1, int(math.ceil((config.epochs or 1.0) * n_batches_epoch)))
@@ -203,21 +205,16 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     step = int(local_copy(state.step))
     if meta.get("stopped") or step >= run.total:
         return state, meta
-    cfg = run.config
+    cfg = run.config.train
     # the step the loss turns from MSE to NLL (Gaussian head), kept with the checkpoints
-    nll_from = meta.setdefault("nll_from", cfg.nll_from(run.total))
-    if "best_by" not in meta:  # a checkpoint from before the choice: validation RMSE, as it was trained
-        meta["best_by"] = "rmse"
-    elif meta["best_by"] is None:
+    nll_from = meta.setdefault("nll_from", run.config.nll_from(run.total))
+    if meta["best_by"] is None:
         meta["best_by"] = ("nll" if nll_from is not None and nll_from < run.total
                            else "rmse_geomean" if cfg.val_average == "geometric" else "rmse")
     weights = step_weights(cfg.step_weight_power)
-    if run.mesh is None:
-        train_step = make_train_step(run.model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight,
-                                     cfg.nll_beta)
-    else:
-        train_step = make_sharded_train_step(create_model(build_model(cfg)[0], AXIS), run.tx, cfg.ema, run.mesh,
-                                             nll_from, weights, cfg.maneuver_weight, cfg.nll_beta)
+    model = run.model if run.mesh is None else create_model(run.config.model, AXIS)  # batch norm sees the mesh
+    train_step = make_train_step(model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight, cfg.nll_beta,
+                                 mesh=run.mesh)
     validator = _Validator(run)
     batches = _Batches(run)
     out = _Progress(run, step, progress)
@@ -272,9 +269,9 @@ class _Batches:
         r = self.run
         while True:
             if self.epoch != meta["epoch"]:
-                order = epoch_order(r.train_idx, r.config.seed, meta["epoch"], True)
+                order = epoch_order(r.train_idx, r.config.train.seed, meta["epoch"], True)
                 self.epoch = meta["epoch"]
-                self.plan = plan_global_batches(r.prep.nbr_counts(), order, r.spec, r.config.batch_shards)
+                self.plan = plan_global_batches(r.prep.nbr_counts(), order, r.spec, r.config.train.batch_shards)
             if meta["batch"] < len(self.plan):
                 break
             meta["epoch"], meta["batch"] = meta["epoch"] + 1, 0
@@ -289,7 +286,7 @@ class _Validator:
     """Recomputes batch-norm statistics, then scores the validation subset (RMSE at 1-5 s)."""
 
     def __init__(self, run: Run):
-        cfg = run.config
+        cfg = run.config.train
         self.run, self.eval_step, self.recompute_bn = run, make_eval_step(run.model), make_bn_recompute(run.model)
         bn_idx = np.sort(epoch_order(run.train_idx, cfg.seed, 1_000_005, True)[: cfg.bn_batches * cfg.eval_batch_size])
         self.bn_batches = list(iterate_batches(run.prep, bn_idx, run.eval_spec, shuffle=False)) if cfg.bn_batches else []
@@ -337,8 +334,8 @@ def _criterion(meta: dict, val: dict):
     """What picks the best checkpoint (its mean, lower is better): the validation NLL per
     horizon for a Gaussian head that reaches its NLL phase (what that phase trains; the lowest
     RMSE there came at the phase's first evaluation, before sigma and rho had learned), else
-    the RMSE per horizon (`--val-average arithmetic`, the default, and checkpoints saved before
-    the choice existed), or their geometric mean (`--val-average geometric`)."""
+    the RMSE per horizon (`--train.val_average arithmetic`, the default), or their geometric
+    mean (`--train.val_average geometric`)."""
     by = meta.get("best_by")
     if by == "nll":
         return val["nll"]
@@ -379,7 +376,7 @@ class _Progress:
             from tqdm.auto import tqdm
 
             # fits 80 columns: "gisnet  45%|███  | 675/1500 [01:10<01:25] ep 4, train 1.95 m, 9.6 st/s"
-            self.bar = tqdm(total=run.total, initial=step, desc=run.config.model, dynamic_ncols=True,
+            self.bar = tqdm(total=run.total, initial=step, desc=run.config.model.name, dynamic_ncols=True,
                             bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]"
                                        "{postfix}")
         self.plain_every = max(LOG_EVERY, (run.total // 20) // LOG_EVERY * LOG_EVERY)
@@ -399,7 +396,7 @@ class _Progress:
         if self.bar is not None:
             self.bar.update(step - self.bar.n)
             self.bar.set_postfix_str(f"ep {rec['epoch']}, train {rec['train_rmse_m']:.2f} m, {self.sps:.1f} st/s")
-        elif step % self.plain_every == 0 and step % self.run.config.eval_every != 0:
+        elif step % self.plain_every == 0 and step % self.run.config.train.eval_every != 0:
             self.run.log(f"step {step}/{self.run.total}, epoch {rec['epoch']}: train RMSE {rec['train_rmse_m']:.2f} m, "
                          f"{self.sps:.1f} steps/s, about {self._left(step)} left")
 

@@ -14,14 +14,13 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from gisnet_jax.errors import GisnetError
 from gisnet_jax.data.protocol import T_FUT
 from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.models.gisnet import maneuver_classes
-from gisnet_jax.training.config import TrainConfig
+from gisnet_jax.config import TrainConfig
 
 __all__ = ["TrainState", "init_state", "start_from", "eval_variables", "masked_mse", "step_weights", "weighted_nll",
-           "make_train_step", "make_sharded_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
+           "make_train_step", "make_bn_recompute", "learning_rate", "make_optimizer"]
 
 
 @flax.struct.dataclass
@@ -109,8 +108,10 @@ def maneuver_cross_entropy(out: dict, batch):
 
 
 def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, weights=None,
-                    maneuver_weight: float = 1.0, nll_beta: float = 0.0):
-    """train_step(state, batch) -> (state, metrics); jitted, donating the state.
+                    maneuver_weight: float = 1.0, nll_beta: float = 0.0, mesh=None):
+    """train_step(state, batch) -> (state, metrics); jitted, donating the state. With `mesh`,
+    the batch is split across its devices (see `_sharded_train_step`); `model` must then be
+    built with the mesh's axis name.
 
     The loss is the masked MSE of the (mean) positions; for a Gaussian head from step
     `nll_from` on, the negative log-likelihood. `weights` (from `step_weights`, None: all
@@ -120,6 +121,9 @@ def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, we
     min(ema, (1 + step) / (10 + step)) so that early steps are not averaged in for long.
     """
 
+    if mesh is not None:
+        return _sharded_train_step(model, tx, ema, mesh, nll_from, weights, maneuver_weight, nll_beta)
+
     def train_step(state: TrainState, batch):
         rng = jax.random.fold_in(state.rng, state.step)
         (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight, nll_beta)
@@ -128,9 +132,9 @@ def make_train_step(model, tx, ema: float = 0.0, nll_from: int | None = None, we
     return jax.jit(train_step, donate_argnums=0)
 
 
-def make_sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None = None, weights=None,
-                            maneuver_weight: float = 1.0, nll_beta: float = 0.0):
-    """The same step with the batch split across the devices of `mesh` (leading axis of every
+def _sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None, weights, maneuver_weight: float,
+                        nll_beta: float):
+    """The step with the batch split across the devices of `mesh` (leading axis of every
     batch leaf: one device part each). `model` must be built with the mesh's axis name, so
     that batch norm and dropout see the global batch. The loss sums, valid-step counts and
     gradients are summed across devices before the mean: the step is that of the global
@@ -260,13 +264,11 @@ def make_bn_recompute(model):
 def learning_rate(config: TrainConfig, total_steps: int):
     """The learning rate as a function of the step (an optax schedule) or a constant."""
     if config.schedule == "constant":
-        return config.peak_lr()
-    if config.schedule == "cosine":
-        warm = min(config.warmup_steps, max(total_steps - 1, 0))
-        lr = config.peak_lr()
-        return optax.warmup_cosine_decay_schedule(0.0 if warm else lr, lr, warm, max(total_steps, warm + 1),
-                                                  lr * config.lr_end_frac)
-    raise GisnetError(f"unknown schedule {config.schedule!r}")
+        return config.lr
+    warm = min(config.warmup_steps, max(total_steps - 1, 0))  # "cosine"
+    lr = config.lr
+    return optax.warmup_cosine_decay_schedule(0.0 if warm else lr, lr, warm, max(total_steps, warm + 1),
+                                              lr * config.lr_end_frac)
 
 
 def make_optimizer(config: TrainConfig, total_steps: int | None = None):

@@ -1,5 +1,6 @@
-"""A run's folder: the config check on resume, provenance, the budget's extension, the curve
-file, results records, and rescoring a finished run on other data."""
+"""A run's folder: the config check on resume (and the schema version), provenance, the
+budget's extension, the curve file, results records, loading a trained run, and rescoring a
+finished run on other data."""
 
 from __future__ import annotations
 
@@ -13,19 +14,21 @@ from typing import Any
 
 import jax
 
-from gisnet_jax.data.batching import iterate_batches
+import numpy as np
+
+from gisnet_jax.config import BUDGET_FIELDS, SCHEMA_VERSION, SECTIONS, Config, flag_of
+from gisnet_jax.data.batching import Batch
+from gisnet_jax.data.protocol import N_CELLS, T_FUT, T_HIST
 from gisnet_jax.errors import ConfigMismatchError, GisnetError
 from gisnet_jax.evaluate import HORIZONS_S, evaluate_split, make_eval_step
 from gisnet_jax.io import write_atomic_text, write_json
-from gisnet_jax.models.factory import ABLATION_FIELDS, config_from_dict, create_model, is_trainable
+from gisnet_jax.models.factory import create_model
 from gisnet_jax.training.checkpoints import CheckpointStore
-from gisnet_jax.training.config import (FLAG_GROUPS, LEGACY_GAUSSIAN_LR, TrainConfig, build_model,
-                                       train_config_from_dict)
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.step import eval_variables, init_state, make_optimizer
 
 __all__ = ["check_workdir_config", "write_run_config", "record_extension", "truncate_metrics", "result_record",
-           "variant_name", "load_run_config", "restore_variables", "evaluate_workdir"]
+           "variant_name", "load_run_config", "load_run", "restore_variables", "shape_batch", "evaluate_workdir"]
 
 
 def versions() -> dict:
@@ -49,107 +52,110 @@ def git_commit() -> str | None:
         return None
 
 
-def _extends(old: dict, new: dict, diff: list) -> bool:
-    """True when `new` only gives the run a larger budget (--max-steps or --epochs)."""
-    if not diff or not set(diff) <= {"max_steps", "epochs"}:
-        return False
-    if old["max_steps"] is not None and new["max_steps"] is not None:
-        return new["max_steps"] > old["max_steps"] and old["epochs"] == new["epochs"]
-    if old["max_steps"] is None and new["max_steps"] is None:
-        return old["epochs"] is not None and new["epochs"] is not None and new["epochs"] > old["epochs"]
+def _extends(old, new) -> bool:
+    """True when the train section `new` gives the run of `old` a larger budget (--max-steps or --epochs)."""
+    if old.max_steps is not None and new.max_steps is not None:
+        return new.max_steps > old.max_steps and old.epochs == new.epochs
+    if old.max_steps is None and new.max_steps is None:
+        return old.epochs is not None and new.epochs is not None and new.epochs > old.epochs
     return False
 
 
-def _saved_peak_lr(saved: dict, old_cfg: TrainConfig) -> float:
-    """The rate that a saved run trained at: recorded since the Gaussian head's default rose;
-    before that, a Gaussian head without a rate of its own ran at LEGACY_GAUSSIAN_LR."""
-    if "peak_lr" in saved:
-        return saved["peak_lr"]
-    return LEGACY_GAUSSIAN_LR if old_cfg.lr is None and old_cfg.head == "gaussian" else old_cfg.peak_lr()
-
-
-def check_workdir_config(workdir: Path, config: TrainConfig) -> str:
-    """"new", "resume" or "extend" (the same run with a larger --max-steps or --epochs); raises
-    ConfigMismatchError when the workdir's run had other options."""
-    path = workdir / "config.json"
+def load_run_config(workdir: str | Path) -> Config:
+    """The Config that a workdir's run was made with; a workdir of another SCHEMA_VERSION is
+    refused with one line that says what to do."""
+    path = Path(workdir) / "config.json"
     if not path.exists():
-        return "new"
+        raise GisnetError(f"{workdir}: no config.json; expected the workdir of a training run")
     saved = json.loads(path.read_text())
-    old_cfg = train_config_from_dict(saved.get("config", {}))
-    old, new = old_cfg.to_dict(), config.to_dict()
-    diff = [k for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
-    # what counts is the rate: one given there that is the default now (or back) is the same run
-    rates = _saved_peak_lr(saved, old_cfg), config.peak_lr()
-    diff = sorted([k for k in diff if k != "lr"] + (["lr"] if rates[0] != rates[1] else []))
-    if old_cfg.graph_ahead() == config.graph_ahead():  # the reach the model gets, not how it was asked for
-        diff = [k for k in diff if k != "graph_ahead_ft"]
-    # a switch left at the model's default there and given now with the value that default had
-    # is the same run (the way to resume it once the default has changed), and so is a switch
-    # given there that the model's default now is: what counts is the model they resolve to
-    was = config_from_dict(saved["model_config"]) if "model_config" in saved else None
-    old_m, new_m = (_as_json(was), _as_json(build_model(config)[0])) if was is not None else (None, None)
-    same_model = was is not None and old_m == new_m
-    diff = [k for k in diff if not (k in ABLATION_FIELDS and (same_model or (
-        old.get(k) is None and was is not None and getattr(was, k) == new.get(k))))]
-    extend = _extends(old, new, diff)
-    if extend:
-        diff = []
-    if not diff and was is not None:  # the same switches may resolve to other model defaults
-        changed = [k for k in sorted(old_m) if old_m[k] != new_m.get(k)]
-        if changed:
-            desc = "; ".join(f"{k}: {old_m[k]!r} there, {new_m.get(k)!r} now" for k in changed)
-            raise ConfigMismatchError(f"{workdir} holds a run of another model definition ({desc}); use another "
-                                      "--workdir, or pass those options explicitly to resume")
-    if diff:
-        shown = lambda k, i: f"{rates[i]:g}" if k == "lr" else repr((old, new)[i].get(k))
-        desc = "; ".join(f"{_FLAGS.get(k, '--' + k.replace('_', '-'))}: {shown(k, 0)} there, {shown(k, 1)} now"
-                         for k in diff)
-        raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
-                                  "or the same options to resume (a larger --max-steps or --epochs extends it)")
-    return "extend" if extend else "resume"
+    version = saved.get("schema_version", 0)
+    if version != SCHEMA_VERSION:
+        commit = saved.get("git_commit") or "unknown"
+        raise ConfigMismatchError(f"{workdir} was written by configuration version {version} (commit {commit}); this "
+                                  f"is version {SCHEMA_VERSION}: train again in another --workdir, or check out "
+                                  "that commit to resume or rescore it")
+    try:
+        return Config.from_dict(saved["config"])
+    except (GisnetError, TypeError) as e:
+        raise ConfigMismatchError(f"{workdir}/config.json: {e}") from None
 
 
-# the command-line flag of each TrainConfig field (--hist-noise for hist_noise_ft, ...)
-_FLAGS = {field: flag for rows in FLAG_GROUPS.values() for flag, field, _ in rows}
+def check_workdir_config(workdir: Path, config: Config) -> str:
+    """"new", "resume" or "extend" (the same run with a larger --max-steps or --epochs); raises
+    ConfigMismatchError when the workdir's run had other options or another schema version."""
+    if not (Path(workdir) / "config.json").exists():
+        return "new"
+    old = load_run_config(workdir)
+    there, now = old.flat(), config.flat()
+    diff = [k for k in there if there[k] != now[k]]
+    if not diff:
+        return "resume"
+    if set(diff) <= set(BUDGET_FIELDS) and _extends(old.train, config.train):
+        return "extend"
+    desc = "; ".join(f"{_flag(k)}: {there[k]!r} there, {now[k]!r} now" for k in diff)
+    raise ConfigMismatchError(f"{workdir} holds a run with other options ({desc}); use another --workdir "
+                              "or the same options to resume (a larger --max-steps or --epochs extends it)")
 
 
-def _as_json(mcfg) -> dict:
-    """A model config as config.json holds it (tuples as lists), so that two compare alike."""
-    return json.loads(json.dumps(dataclasses.asdict(mcfg)))
+def _flag(key: str) -> str:
+    section, name = key.split(".", 1)
+    return flag_of(section, next(f for f in dataclasses.fields(SECTIONS[section]) if f.name == name))
 
 
-def write_run_config(workdir: Path, config: TrainConfig, mcfg, data_desc: str, spec) -> None:
-    """config.json: the options, the resolved model, versions, commit, data and batch shape."""
+def write_run_config(workdir: Path, config: Config, data_desc: str, spec) -> None:
+    """config.json: the schema version, the configuration, versions, commit, data and batch shape."""
     workdir.mkdir(parents=True, exist_ok=True)
     write_atomic_text(workdir / "config.json", json.dumps(
-        {"config": config.to_dict(), "peak_lr": config.peak_lr(), "model_config": dataclasses.asdict(mcfg),
-         "versions": versions(),
+        {"schema_version": SCHEMA_VERSION, "config": config.to_dict(), "versions": versions(),
          "git_commit": git_commit(), "data": data_desc, "batch_spec": dataclasses.asdict(spec)}, indent=2))
 
 
-def restore_variables(workdir: Path, model, config: TrainConfig, example_batch, which: str = "best"):
+def shape_batch() -> Batch:
+    """A batch of one scene with one neighbour in every cell: the shapes that initialise a
+    model's variables (which do not depend on the batch's sizes) before a checkpoint fills them."""
+    n = N_CELLS + 1
+    return Batch(np.zeros((1, T_HIST, 2), np.float32), np.zeros((1, T_FUT, 2), np.float32),
+                 np.zeros((1, T_FUT), bool), np.ones(1, bool), np.zeros((n, T_HIST, 2), np.float32),
+                 np.zeros(n, np.int32), np.ones(n, np.int32), np.zeros(n, bool), np.zeros(1, np.int32),
+                 np.zeros(1, np.int32))
+
+
+def restore_variables(workdir: Path, model, config: Config, example_batch=None, which: str = "best"):
     """Model variables from the workdir's best (or latest) checkpoint, and its meta (with
     meta["checkpoint"] = {"kind", "step"})."""
-    like = init_state(model, make_optimizer(config), example_batch, config.seed, config.ema)
-    with CheckpointStore(workdir, config.keep_checkpoints) as store:
+    like = init_state(model, make_optimizer(config.train), shape_batch() if example_batch is None else example_batch,
+                      config.train.seed, config.train.ema)
+    with CheckpointStore(workdir, config.train.keep_checkpoints) as store:
         state, meta = store.restore_for_eval(like, which)
     return eval_variables(state), meta
 
 
-def initial_variables(init_from: str, mcfg, like: dict, example_batch) -> tuple[dict, str]:
+def load_run(workdir: str | Path, which: str = "best") -> tuple[Config, Any, dict, dict | None]:
+    """(config, flax module, variables, checkpoint) of a trained run: its best checkpoint (or
+    the latest); cv has no variables ({}) and no checkpoint (None). The one loader of a
+    trained run: evaluation, the predictor, the probe and --init-from use it."""
+    workdir = Path(workdir)
+    config = load_run_config(workdir)
+    model = create_model(config.model)
+    if not config.model.trainable:
+        return config, model, {}, None
+    variables, meta = restore_variables(workdir, model, config, which=which)
+    return config, model, variables, meta["checkpoint"]
+
+
+def initial_variables(init_from: str, mcfg, like: dict) -> tuple[dict, str]:
     """(variables, what differs): the variables that --init-from names, those of the best
     checkpoint (else the latest) of that workdir, whose parameters and batch-norm statistics
     must have the shapes of `like`, this run's own; and the model options in which that run
     differs from this one ("" when none)."""
-    src = Path(init_from).expanduser()
-    src_config, src_mcfg = load_run_config(src)
-    if not is_trainable(src_mcfg):  # this run's own model is checked by TrainConfig
-        raise GisnetError(f"--init-from {init_from}: a run of {src_mcfg.name}, which has no parameters to start from")
-    variables, _ = restore_variables(src, create_model(src_mcfg), src_config, example_batch)
+    src_config, _, variables, _ = load_run(Path(init_from).expanduser())
+    if not src_config.model.trainable:  # this run's own model is checked by Config
+        raise GisnetError(f"--init-from {init_from}: a run of {src_config.model.name}, which has no parameters to "
+                          "start from")
     shapes = lambda tree: jax.tree_util.tree_map(lambda x: tuple(x.shape), tree)
     theirs = {k: shapes(variables[k]) for k in ("params", "batch_stats")}  # eval_variables: both keys
     ours = {k: shapes(like.get(k, {})) for k in ("params", "batch_stats")}
-    a, b = _as_json(src_mcfg), _as_json(mcfg)
+    a, b = dataclasses.asdict(src_config.model), dataclasses.asdict(mcfg)
     changed = "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in sorted(b) if a.get(k) != b.get(k))
     if theirs != ours:
         raise GisnetError(f"--init-from {init_from}: its model's parameters do not fit this run's model "
@@ -157,7 +163,7 @@ def initial_variables(init_from: str, mcfg, like: dict, example_batch) -> tuple[
     return variables, changed
 
 
-def record_extension(workdir: Path, config: TrainConfig) -> None:
+def record_extension(workdir: Path, config: Config) -> None:
     """config.json takes the new budget and lists the old one under "extended"; the shorter
     run's results.json is kept as results-<steps>-steps.json (it no longer describes the run)."""
     path = workdir / "config.json"
@@ -170,8 +176,8 @@ def record_extension(workdir: Path, config: TrainConfig) -> None:
         kept = workdir / f"results-{steps}-steps.json"
         results.replace(kept)
     saved.setdefault("extended", []).append(
-        {"from": {"max_steps": old.get("max_steps"), "epochs": old.get("epochs")},
-         "to": {"max_steps": config.max_steps, "epochs": config.epochs},
+        {"from": {"max_steps": old["train"]["max_steps"], "epochs": old["train"]["epochs"]},
+         "to": {"max_steps": config.train.max_steps, "epochs": config.train.epochs},
          "previous_results": kept.name if kept else None, "date": time.strftime("%Y-%m-%d %H:%M:%S")})
     saved["config"] = config.to_dict()
     write_atomic_text(path, json.dumps(saved, indent=2))
@@ -184,9 +190,9 @@ def truncate_metrics(path: Path, step: int) -> None:
         write_atomic_text(path, "".join(line + "\n" for line in keep))
 
 
-def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res: dict, data_desc: str) -> dict:
+def result_record(config: Config, data_config: Config, split: str, res: dict, data_desc: str) -> dict:
     """The results.json form of an evaluation: model, split, horizons, RMSE, data, options."""
-    return {"model": config.model, "split": split, "horizons_s": list(HORIZONS_S),
+    return {"model": config.model.name, "split": split, "horizons_s": list(HORIZONS_S),
             "rmse_m": [round(float(v), 4) for v in res["rmse_m"]],
             "rmse_m_per_step": [round(float(v), 4) for v in res["rmse_m_per_step"]],
             "n_test": res["n"], "data": data_desc,
@@ -203,25 +209,14 @@ def result_record(config: TrainConfig, data_config: TrainConfig, split: str, res
             **({"rmse_m_by_context": {k: {"n": g["n"], "rmse_m": [round(float(v), 4) for v in g["rmse_m"]]}
                                       for k, g in res["rmse_m_by_context"].items()}}
                if "rmse_m_by_context" in res else {}),
-            "options": {**data_config.protocol().to_dict(), **config.model_overrides(),
-                        **({"init_from": config.init_from} if config.init_from is not None else {})},
+            "options": {"preset": config.preset, **data_config.protocol().to_dict(), **config.changes()},
             "variant": variant_name(config)}
 
 
-def variant_name(config: TrainConfig) -> str:
-    o = config.model_overrides()
-    return config.model + "".join(f"+{k}={v}" for k, v in sorted(o.items()))
-
-
-def load_run_config(workdir: Path) -> tuple[TrainConfig, Any]:
-    """The training and model configs that a workdir's run was made with."""
-    path = Path(workdir) / "config.json"
-    if not path.exists():
-        raise GisnetError(f"{workdir}: no config.json; expected the workdir of a training run")
-    saved = json.loads(path.read_text())
-    config = train_config_from_dict(saved["config"])
-    mcfg = config_from_dict(saved["model_config"]) if "model_config" in saved else build_model(config)[0]
-    return config, mcfg
+def variant_name(config: Config) -> str:
+    """<model>[@<preset>][+field=value...]: the model and what its flags changed from its preset."""
+    preset = "" if config.preset == "default" else f"@{config.preset}"
+    return config.model.name + preset + "".join(f"+{k}={v}" for k, v in sorted(config.changes().items()))
 
 
 def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: str = "test",
@@ -232,23 +227,15 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     workdir); never touches the training run's results.json.
     """
     workdir = Path(workdir)
-    config, mcfg = load_run_config(workdir)
     if split not in ("train", "val", "test", "all"):
         raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
-    data_config = dataclasses.replace(config, data_dir=data_dir) if data_dir else config
-    model = create_model(mcfg)
+    config, model, variables, checkpoint = load_run(workdir)
+    data_config = config.replace(data_dir=data_dir) if data_dir else config
     prep, _, data_desc = load_data(data_config, log=log)
-    spec = batch_spec(prep, config.eval_batch_size)
+    spec = batch_spec(prep, config.train.eval_batch_size)
     idx = prep.split_indices(split)
     if len(idx) == 0:
         raise GisnetError(f"the {split} split of {data_desc} holds no samples")
-    example = next(iterate_batches(prep, idx[:1], spec, shuffle=False))
-    checkpoint = None
-    if is_trainable(mcfg):
-        variables, meta = restore_variables(workdir, model, config, example)
-        checkpoint = meta["checkpoint"]
-    else:
-        variables = {}
     res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
     result = result_record(config, data_config, split, res, data_desc)
     result.update(workdir=str(workdir), checkpoint=checkpoint)
