@@ -1,0 +1,140 @@
+"""Writes the generated documents: docs/cli.md (every script's flags, from its --help) and the
+results (docs/results.md, and README's results table) from the sweeps' JSON in results/.
+
+    python -m experiments.write_docs                                        # both, from results/*.json
+    python -m experiments.write_docs --sweep synthetic=runs/sweep-synthetic # take a sweep's ablation.json first
+
+No figure in the results is typed by hand: each is read from results/<name>.json, a copy of
+a sweep's ablation.json (which records its command, date and commit). tests/test_docs.py
+checks that the committed documents are what this command writes.
+"""
+
+import argparse
+import contextlib
+import importlib
+import io
+import json
+import os
+import re
+import shutil
+import sys
+from pathlib import Path
+
+from gisnet_jax.cli import run_cli
+from gisnet_jax.errors import GisnetError
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+# the scripts of docs/cli.md, in its order; those with config flags show every flag (--help-all)
+SCRIPTS = ("train_ngsim", "ablation", "evaluate", "prepare_ngsim", "make_synthetic", "plot", "compare", "probe",
+           "bench", "write_docs")
+# the sweeps of the results table, in its order, with the title of their data
+SWEEPS = {"synthetic": "the embedded synthetic default (5 simulated minutes of US-101-like traffic)",
+          "us101": "the real US-101 slice (../shared/ngsim, 370 vehicles)"}
+README_START, README_END = "<!-- results table: python -m experiments.write_docs -->", "<!-- end of results table -->"
+
+
+def script_help(name: str) -> str:
+    """What `python -m experiments.<name> --help-all` (or --help) prints, 100 columns wide."""
+    mod = importlib.import_module(f"experiments.{name}")
+    argv0, columns = sys.argv[0], os.environ.get("COLUMNS")
+    sys.argv[0], os.environ["COLUMNS"] = f"python -m experiments.{name}", "100"
+    out = io.StringIO()
+    try:
+        for flag in ("--help-all", "--help"):
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+                try:
+                    mod.main([flag])
+                except SystemExit as e:
+                    if e.code == 0:
+                        break
+    finally:
+        sys.argv[0] = argv0
+        if columns is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = columns
+    return out.getvalue()
+
+
+def cli_reference() -> str:
+    parts = ["# Command-line reference", "",
+             "Written by `python -m experiments.write_docs` from each script's `--help-all` (or `--help`); do not "
+             "edit by hand. Every configuration field is also a dotted flag (`--model.FIELD`, `--data.FIELD`, "
+             "`--train.FIELD`); the fields, their checks and the presets live in `gisnet_jax/config.py` and "
+             "`gisnet_jax/configs/`.", ""]
+    for name in SCRIPTS:
+        parts += [f"## `python -m experiments.{name}`", "", "```text", script_help(name).rstrip(), "```", ""]
+    return "\n".join(parts)
+
+
+def _row(name: str, v: dict, cv: dict | None) -> str:
+    cells = [f"{m:.3f} ± {s:.3f}" for m, s in zip(v["mean_rmse_m"], v["std_rmse_m"])]
+    ratio = f"{v['mean_rmse_m'][-1] / cv['mean_rmse_m'][-1]:.3f}" if cv else "—"
+    return f"| {name} | " + " | ".join(cells) + f" | {ratio} |"
+
+
+def results_table(sweeps: dict) -> str:
+    """The results table (markdown) of the sweeps {name: ablation.json's dict}."""
+    lines = []
+    for name, res in sweeps.items():
+        cv = res["variants"].get("cv")
+        lines += [f"**{SWEEPS.get(name, name)}**: test RMSE (m), mean ± std over seeds {res['seeds']}, "
+                  f"{res['variants'][next(iter(res['variants']))]['n_test']:,} test samples; "
+                  f"{res['budget']['max_steps']:,} steps of {res['budget']['batch_size']} scenes; "
+                  f"{res['date']}, commit {(res.get('git_commit') or 'unknown')[:7]}.", "",
+                  "| variant | 1 s | 2 s | 3 s | 4 s | 5 s | of CV at 5 s |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [_row(v, x, cv) for v, x in res["variants"].items()]
+        lines += ["", f"Command: `{res['command']}`" if res.get("command") else "", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def load_sweeps() -> dict:
+    found = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
+    return {k: found[k] for k in [*[s for s in SWEEPS if s in found], *[s for s in found if s not in SWEEPS]]}
+
+
+def results_doc(sweeps: dict) -> str:
+    return "\n".join([
+        "# Results", "",
+        "Written by `python -m experiments.write_docs` from `results/*.json` (copies of the sweeps' "
+        "`ablation.json`); do not edit by hand. Variants: `<model>` is the default preset, `<model>-paper` the "
+        "paper's (`gisnet_jax/configs/`). Every run is scored on the test split, vehicles never seen in "
+        "training; `cv` is constant velocity on the same samples.", "",
+        results_table(sweeps).rstrip(), "",
+        "Published (the paper's Table I, real NGSIM, not comparable with other data): "
+        "docs/protocol.md; the per-seed figures are in the JSON files.", ""])
+
+
+def readme_with_table(readme: str, sweeps: dict) -> str:
+    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
+    if not pattern.search(readme):
+        raise GisnetError(f"README.md has no results block ({README_START} ... {README_END})")
+    return pattern.sub(lambda _: f"{README_START}\n{results_table(sweeps)}{README_END}", readme)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.write_docs", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sweep", action="append", default=[], metavar="NAME=DIR",
+                   help="copy DIR/ablation.json to results/NAME.json first")
+    a = p.parse_args(argv)
+    for item in a.sweep:
+        name, _, folder = item.partition("=")
+        src = Path(folder) / "ablation.json"
+        if not name or not src.exists():
+            raise GisnetError(f"--sweep {item}: expected NAME=DIR with DIR/ablation.json")
+        RESULTS.mkdir(exist_ok=True)
+        shutil.copyfile(src, RESULTS / f"{name}.json")
+    (ROOT / "docs" / "cli.md").write_text(cli_reference())
+    sweeps = load_sweeps()
+    (ROOT / "docs" / "results.md").write_text(results_doc(sweeps))
+    readme = ROOT / "README.md"
+    readme.write_text(readme_with_table(readme.read_text(), sweeps))
+    print(f"wrote docs/cli.md, docs/results.md and README's results table ({', '.join(sweeps) or 'no sweeps'})")
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,39 @@
+"""The generated documents are what their command writes: docs/results.md and README's results
+table from results/*.json, every figure read from the sweeps' JSON."""
+
+import json
+from pathlib import Path
+
+from experiments.write_docs import README_END, README_START, load_sweeps, readme_with_table, results_doc, results_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_results_md_and_the_readme_table_are_what_the_command_writes():
+    sweeps = load_sweeps()
+    assert (ROOT / "docs" / "results.md").read_text() == results_doc(sweeps), "run: python -m experiments.write_docs"
+    readme = (ROOT / "README.md").read_text()
+    assert readme_with_table(readme, sweeps) == readme, "run: python -m experiments.write_docs"
+    assert readme.count(README_START) == 1 and readme.count(README_END) == 1
+
+
+def test_the_table_shows_each_variant_as_its_json_has_it():
+    sweep = {"variants": {"cv": {"mean_rmse_m": [1.0, 2.0, 3.0, 4.0, 8.0], "std_rmse_m": [0.0] * 5, "n_test": 1234},
+                          "gisnet-paper": {"mean_rmse_m": [0.25, 0.5, 1.0, 2.0, 2.5],
+                                           "std_rmse_m": [0.001, 0.002, 0.003, 0.004, 0.005], "n_test": 1234}},
+             "seeds": [0, 1, 2], "budget": {"max_steps": 2500, "batch_size": 128}, "date": "2026-12-21",
+             "git_commit": "abcdef0123", "command": "python -m experiments.ablation --workdir W"}
+    table = results_table({"synthetic": sweep})
+    assert "| gisnet-paper | 0.250 ± 0.001 | 0.500 ± 0.002 | 1.000 ± 0.003 | 2.000 ± 0.004 | 2.500 ± 0.005 | 0.312 |" in table
+    assert "| cv | 1.000 ± 0.000 |" in table and "1,234 test samples" in table and "commit abcdef0" in table
+    assert "seeds [0, 1, 2]" in table and "`python -m experiments.ablation --workdir W`" in table
+
+
+def test_every_results_file_is_a_sweep_of_3_seeds_or_more():
+    for name, sweep in load_sweeps().items():
+        assert len(sweep["seeds"]) >= 3 and "cv" in sweep["variants"], name
+        assert sweep.get("command") and sweep.get("date"), name
+        for v in sweep["variants"].values():
+            assert len(v["rmse_m_per_seed"]) == len(sweep["seeds"])
+    for path in (ROOT / "results").glob("*.json"):
+        json.loads(path.read_text())
