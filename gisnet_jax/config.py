@@ -304,8 +304,7 @@ class Config:
     def replace(self, **fields) -> "Config":
         """This config with fields changed by dotted or flat name (``train.lr=...``, ``lr=...``),
         resolved again from its preset: what it changed there, then `fields`."""
-        given = {**self.changes(), **_canonical_keys(fields)}
-        return resolve(self.preset, given.pop("model.name", self.model.name), given)
+        return resolve(self.preset, self.model.name, {**self.changes(), **_canonical_keys(fields)})
 
     def run_name(self) -> str:
         """<model>-<8 hex digits of the resolved config but its budget, and SCHEMA_VERSION>: the
@@ -405,13 +404,15 @@ assert MODEL_NAMES == dataclasses.fields(ModelConfig)[0].metadata["choices"]
 _FLAT = {f.name: f"{s}.{f.name}" for s, f in fields_of()}
 _FLAT["model"] = "model.name"
 assert len(_FLAT) == len(fields_of()) + 1, "field names must be unique across sections"
+_DOTTED = set(_FLAT.values())
 
 
 def _canonical_keys(values: dict) -> dict:
+    """{dotted name: value} of fields given by dotted or flat name ("model" for the model's name)."""
     out = {}
     for k, v in values.items():
         key = k if "." in k else _FLAT.get(k)
-        if key is None or key.split(".", 1)[1] not in {f.name for f in dataclasses.fields(SECTIONS[key.split(".")[0]])}:
+        if key not in _DOTTED:
             raise ConfigError(f"unknown config field {k!r}")
         out[key] = v
     return out
@@ -430,10 +431,12 @@ def resolve(preset: str = "default", model: str = "gisnet", overrides: dict | No
     on top: preset -> the model's architecture (MODELS) -> overrides."""
     from gisnet_jax.configs import preset_overrides
 
+    overrides = _canonical_keys(overrides or {})
+    model = overrides.pop("model.name", model)
     if model not in MODELS:
         raise ConfigError(f"unknown model {model!r}; valid models: {', '.join(MODEL_NAMES)}")
     values = {**preset_overrides(preset), **{f"model.{k}": v for k, v in MODELS[model].items()},
-              "model.name": model, **_canonical_keys(overrides or {})}
+              "model.name": model, **overrides}
     return _build(preset, values)
 
 
