@@ -213,3 +213,16 @@ def test_model_config_is_not_defined_in_the_model_file():
 
     assert gisnet.ModelConfig is ModelConfig and ModelConfig.__module__ == "gisnet_jax.config"
     assert "class ModelConfig" not in (ROOT / "gisnet_jax" / "models" / "gisnet.py").read_text()
+
+
+@pytest.mark.slow
+def test_the_smoke_preset_trains_end_to_end(tmp_path):
+    """--preset smoke: generation, preparation, 4 steps, evaluation and the results, by the command."""
+    r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", "--preset", "smoke", "--no-progress",
+                        "--workdir", str(tmp_path / "run")], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["config"]["preset"] == "smoke" and saved["config"]["train"]["max_steps"] == 4
+    assert Config.from_dict(saved["config"]) == resolve("smoke")
+    res = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert res["train_steps"] == 4 and len(res["rmse_m"]) == 5 and res["options"]["preset"] == "smoke"

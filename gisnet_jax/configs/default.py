@@ -10,8 +10,9 @@ the target's, a decoder that corrects the constant-velocity extrapolation, x_inf
 starting at zero, Adam on a 4e-3 cosine schedule with a parameter average, and loss weights
 that fall with the horizon. Every field is the dataclass default of `gisnet_jax.config`.
 
-Time on the 2-core CPU machine: about 3.5 min for gisnet on the synthetic default (2,500
-steps). Expected result: docs/results.md, the rows of preset `default`.
+Time on the 2-core CPU machine: 3 min 31 s for gisnet on the synthetic default, with the
+machine to itself (2026-12-21, docs/history.md). Expected result: docs/results.md, the rows
+without a preset suffix.
 """
 
 OVERRIDES: dict = {}

@@ -13,8 +13,8 @@ parameters evaluated; and the reference's neighbour rule (each sample's own spli
 
 Two things stay as in the default preset: the budget (2,500 steps of 128 scenes, so that
 both presets are compared at one budget) and LeakyReLU (CS-LSTM's activation; the paper
-names ReLU). Time on the 2-core CPU machine: about 3 min for gisnet on the synthetic
-default. Expected result: docs/results.md, the rows of preset `paper`.
+names ReLU). Time: at most the default preset's, at the same budget and sizes (one LSTM less,
+and no vehicles ahead of the grid). Expected result: docs/results.md, the `-paper` rows.
 """
 
 OVERRIDES = {

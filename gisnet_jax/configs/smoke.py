@@ -4,7 +4,8 @@
 
 Four training steps of 16 scenes on half a simulated minute of the synthetic default,
 validated every two. Its numbers mean nothing; it only shows that every stage runs.
-Time on the 2-core CPU machine: under a minute, most of it compiling.
+Time on the 2-core CPU machine: under a minute, most of it compiling (tests/test_config.py
+runs this command).
 """
 
 OVERRIDES = {
