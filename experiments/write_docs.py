@@ -83,7 +83,7 @@ def results_table(sweeps: dict) -> str:
         lines += [f"**{SWEEPS.get(name, name)}**: test RMSE (m), mean ± std over seeds {res['seeds']}, "
                   f"{res['variants'][next(iter(res['variants']))]['n_test']:,} test samples; "
                   f"{res['budget']['max_steps']:,} steps of {res['budget']['batch_size']} scenes; "
-                  f"{res['date']}, commit {(res.get('git_commit') or 'unknown')[:7]}.", "",
+                  f"{res['date']}, merged at commit {(res.get('git_commit') or 'unknown')[:7]}.", "",
                   "| variant | 1 s | 2 s | 3 s | 4 s | 5 s | of CV at 5 s |",
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         lines += [_row(v, x, cv) for v, x in res["variants"].items()]

@@ -25,7 +25,7 @@ def test_the_table_shows_each_variant_as_its_json_has_it():
              "git_commit": "abcdef0123", "command": "python -m experiments.ablation --workdir W"}
     table = results_table({"synthetic": sweep})
     assert "| gisnet-paper | 0.250 ± 0.001 | 0.500 ± 0.002 | 1.000 ± 0.003 | 2.000 ± 0.004 | 2.500 ± 0.005 | 0.312 |" in table
-    assert "| cv | 1.000 ± 0.000 |" in table and "1,234 test samples" in table and "commit abcdef0" in table
+    assert "| cv | 1.000 ± 0.000 |" in table and "1,234 test samples" in table and "merged at commit abcdef0" in table
     assert "seeds [0, 1, 2]" in table and "`python -m experiments.ablation --workdir W`" in table
 
 

@@ -189,7 +189,7 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
     wd = tmp_path / "run"
     port = _free_port()
     args = ["--data-dir", str(synth_dir), "--batch-size", "16", "--max-steps", "60", "--eval-every", "10",
-            "--eval-batches", "1", "--patience", "100", "--no-progress", "--workdir", str(wd),
+            "--eval-batches", "1", "--train.patience", "100", "--no-progress", "--workdir", str(wd),
             "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
