@@ -465,6 +465,7 @@ def test_rmse_components_split_the_error_across_and_along_the_road(prepared):
     assert "| CV | along | " + " | ".join(f"{v:.2f}" for v in comp["along"]) + " |" in table
 
 
+@pytest.mark.slow
 def test_graph_ahead_runs_end_to_end_and_its_predictor_takes_those_vehicles(synth_dir, tmp_path):
     """--graph-ahead (default 200 ft for a model with x_info): prepared, trained and scored with
     the vehicles ahead of the grid, and the workdir's predictor takes them (cell 39, frame checks
