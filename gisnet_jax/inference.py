@@ -283,9 +283,9 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene, graph_ahead_ft: float | 
 
 def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
     """A predictor with the best checkpoint of a workdir (or the given checkpoint step folder)."""
-    from gisnet_jax.training import eval_variables, init_state, load_run, make_optimizer, open_checkpoint
+    from gisnet_jax.training import eval_variables, load_run, open_checkpoint
     from gisnet_jax.training.checkpoints import find_workdir
-    from gisnet_jax.training.workdir import load_run_config, shape_batch
+    from gisnet_jax.training.workdir import load_run_config, state_like
 
     path = Path(workdir_or_checkpoint).expanduser().absolute()
     if not path.exists():
@@ -298,6 +298,5 @@ def load_predictor(workdir_or_checkpoint: str | Path) -> Predictor:
 
         config = load_run_config(workdir)
         model = create_model(config.model)
-        like = init_state(model, make_optimizer(config.train), shape_batch(), config.train.seed, config.train.ema)
-        variables = eval_variables(open_checkpoint(path, like)) if config.model.trainable else {}
+        variables = eval_variables(open_checkpoint(path, state_like(model, config))) if config.model.trainable else {}
     return Predictor(model, variables, config.model, config.graph_ahead())

@@ -120,11 +120,16 @@ def shape_batch() -> Batch:
                  np.zeros(1, np.int32))
 
 
+def state_like(model, config: Config, example_batch=None):
+    """A fresh TrainState of the run's model and optimiser: the restore target of its checkpoints."""
+    return init_state(model, make_optimizer(config.train), shape_batch() if example_batch is None else example_batch,
+                      config.train.seed, config.train.ema)
+
+
 def restore_variables(workdir: Path, model, config: Config, example_batch=None, which: str = "best"):
     """Model variables from the workdir's best (or latest) checkpoint, and its meta (with
     meta["checkpoint"] = {"kind", "step"})."""
-    like = init_state(model, make_optimizer(config.train), shape_batch() if example_batch is None else example_batch,
-                      config.train.seed, config.train.ema)
+    like = state_like(model, config, example_batch)
     with CheckpointStore(workdir, config.train.keep_checkpoints) as store:
         state, meta = store.restore_for_eval(like, which)
     return eval_variables(state), meta
