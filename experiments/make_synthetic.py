@@ -1,16 +1,20 @@
-"""Writes synthetic highway traffic in the raw NGSIM format.
+"""Writes synthetic highway traffic in the NGSIM formats of the US DOT.
 
     python -m experiments.make_synthetic --out data/synthetic --minutes 15 --seed 0
+    python -m experiments.make_synthetic --out data/combined --files 6 --format combined
 
 prints one line per file written, e.g.
 ``wrote data/synthetic/trajectories-0750am-0805am.txt: 1,2xx,xxx rows, 2,4xx vehicles``.
+--format raw (default) writes one 18-column text file per period; --format combined writes
+every period into one portal CSV (25 columns, a header, a Location column) with rows of two
+arterial sites mixed in, which the reader leaves out.
 """
 
 import argparse
 import sys
 
 from gisnet_jax.cli import run_cli
-from gisnet_jax.data.synthetic import PERIOD_FILES, SimConfig, simulate, write_raw
+from gisnet_jax.data.synthetic import COMBINED_FILE, PERIOD_FILES, SimConfig, simulate, write_combined, write_raw
 
 
 def main(argv=None):
@@ -21,6 +25,8 @@ def main(argv=None):
     p.add_argument("--files", type=int, default=1, help="periods to simulate, 1-6, named like the NGSIM files")
     p.add_argument("--main-lanes", type=int, default=5, help="main lanes (default 5, plus an auxiliary lane)")
     p.add_argument("--inflow", type=float, default=SimConfig.inflow_veh_h_lane, help="demand, veh/h per main lane")
+    p.add_argument("--format", default="raw", choices=["raw", "combined"],
+                   help="raw: a text file per period (default); combined: one portal CSV of every period")
     a = p.parse_args(argv)
     from pathlib import Path
 
@@ -29,6 +35,12 @@ def main(argv=None):
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(minutes=a.minutes, seed=a.seed, main_lanes=a.main_lanes, inflow_veh_h_lane=a.inflow)
+    if a.format == "combined":
+        periods = [simulate(cfg, period=i) for i in range(a.files)]
+        path = write_combined(periods, out / COMBINED_FILE)
+        print(f"wrote {path}: {sum(len(d) for d in periods):,} rows of {a.files} period(s) and about a third as many "
+              f"of two other sites, {path.stat().st_size / 1e9:.2f} GB")
+        return
     for i in range(a.files):
         df = simulate(cfg, period=i)
         path = write_raw(df, out / PERIOD_FILES[i])

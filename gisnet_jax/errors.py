@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["GisnetError", "ConfigMismatchError", "TrainingDivergedError"]
+__all__ = ["GisnetError", "ConfigMismatchError", "TrainingDivergedError", "EmptySplitError"]
 
 
 class GisnetError(ValueError):
@@ -15,3 +15,7 @@ class ConfigMismatchError(GisnetError):
 
 class TrainingDivergedError(GisnetError):
     """The loss became NaN or Inf."""
+
+
+class EmptySplitError(GisnetError):
+    """The prepared data leave a split empty, or with fewer samples than one batch."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, epoch_order, nbr_budget, padding_fraction, plan_batches
 from gisnet_jax.io import write_atomic_text
-from gisnet_jax.data.protocol import AHEAD_CELL, SPLITS, Prepared, ProtocolOptions, build_samples
+from gisnet_jax.data.protocol import AHEAD_CELL, SPLITS, Prepared, ProtocolOptions, build_samples, check_splits
 from gisnet_jax.data.reader import find_data_files, read_ngsim
 
 __all__ = ["FORMAT_VERSION", "prepare", "load_prepared", "source_fingerprint"]
@@ -45,8 +45,9 @@ def source_fingerprint(data_path: str | Path) -> list[dict]:
     return out
 
 
-def _key(sources, options: ProtocolOptions, strict: bool) -> str:
-    blob = json.dumps({"v": FORMAT_VERSION, "sources": sources, "options": options.to_dict(), "strict": strict},
+def _key(sources, options: ProtocolOptions, strict: bool, lenient: bool = False) -> str:
+    reading = {"strict": strict} if not lenient else {"strict": strict, "lenient": True}  # old keys stay valid
+    blob = json.dumps({"v": FORMAT_VERSION, "sources": sources, "options": options.to_dict(), **reading},
                       sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -85,8 +86,14 @@ def _summary(prep: Prepared, datasets, report, seconds: float, batch_size: int) 
 
 
 def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptions = ProtocolOptions(),
-            strict: bool = False, batch_size: int = 128, log=print) -> tuple[Prepared, dict]:
+            strict: bool = False, batch_size: int = 128, log=print, min_split: int = 1,
+            lenient: bool = False, any_reading: bool = False) -> tuple[Prepared, dict]:
     """Reads and prepares `data_path` into `cache_dir`, or reuses the cache when nothing changed.
+
+    A split with fewer than `min_split` samples is an `EmptySplitError` and nothing is cached
+    (0: no check). `strict`: anomalies are errors; `lenient`: malformed rows are skipped and
+    counted (`read_ngsim`). `any_reading`: a cache of the same sources and options is reused
+    whichever of `strict` and `lenient` prepared it (training reuses what prepare_ngsim wrote).
 
     Returns the prepared arrays (memory-mapped) and the manifest, whose ``summary`` holds
     rows read and dropped, datasets, vehicles, samples per split, mean neighbours, padding
@@ -95,13 +102,17 @@ def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptio
     t0 = time.perf_counter()
     cache_dir = Path(cache_dir)
     sources = source_fingerprint(data_path)
-    key = _key(sources, options, strict)
+    key = _key(sources, options, strict, lenient)
     mpath = cache_dir / "manifest.json"
     if mpath.exists():
         try:
             manifest = json.loads(mpath.read_text())
-            if manifest.get("key") == key and (cache_dir / manifest["data"]).is_dir():
-                log(f"reusing prepared data in {cache_dir} (sources and options unchanged)")
+            same = manifest.get("key") == key or (
+                any_reading and manifest.get("sources") == sources and manifest.get("options") == options.to_dict())
+            if same and (cache_dir / manifest["data"]).is_dir():
+                how = [f for f in ("strict", "lenient") if manifest.get(f)]
+                log(f"reusing prepared data in {cache_dir} (sources and options unchanged"
+                    + (f"; prepared with --{' --'.join(how)}" if how else "") + ")")
                 return load_prepared(cache_dir)
         except (json.JSONDecodeError, KeyError, OSError):
             pass  # unreadable manifest: rebuild
@@ -111,9 +122,10 @@ def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptio
             log(f"reusing prepared data in {cache_dir} (data-{key}: sources and options unchanged)")
             return load_prepared(cache_dir)
         log(f"inputs or options changed: preparing {cache_dir}")
-    datasets, report = read_ngsim(data_path, strict=strict)
+    datasets, report = read_ngsim(data_path, strict=strict, lenient=lenient)
     log(f"read {report.rows_read:,} rows from {len(report.files)} file(s) in {time.perf_counter() - t0:.1f} s")
     prep = build_samples(datasets, options)
+    check_splits(prep, min_split, datasets, str(data_path))  # before anything is written
     summary = _summary(prep, datasets, report, 0.0, batch_size)
     cache_dir.mkdir(parents=True, exist_ok=True)
     tmp = cache_dir / f".tmp-data-{key}-{os.getpid()}"
@@ -122,7 +134,7 @@ def prepare(data_path: str | Path, cache_dir: str | Path, options: ProtocolOptio
     tmp.mkdir()
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     manifest = {"format_version": FORMAT_VERSION, "key": key, "data": final.name, "sources": sources,
-                "options": options.to_dict(), "strict": strict, "summary": summary,
+                "options": options.to_dict(), "strict": strict, "lenient": lenient, "summary": summary,
                 "datasets": summary["datasets"]}
     try:
         for k in Prepared.ARRAYS:

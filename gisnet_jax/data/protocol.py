@@ -21,7 +21,7 @@ import numpy as np
 from gisnet_jax.data.reader import RawDataset
 
 __all__ = ["ProtocolOptions", "Prepared", "build_samples", "T_HIST", "T_FUT", "STEP", "GRID_ROWS", "GRID_COLS",
-           "N_CELLS", "AHEAD_CELL", "REACH_FT", "SPLITS", "NEIGHBOURS"]
+           "N_CELLS", "AHEAD_CELL", "REACH_FT", "SPLITS", "NEIGHBOURS", "check_splits"]
 
 T_HIST = 16  # history points: 3 s at 5 Hz, the last one at t
 T_FUT = 25  # future points: 5 s at 5 Hz
@@ -213,6 +213,34 @@ def build_samples(datasets: list[RawDataset], options: ProtocolOptions = Protoco
     counts = np.concatenate([p["nbr_count"] for p in parts]) if parts else np.zeros(0, np.int64)
     cat["nbr_ptr"] = np.r_[0, np.cumsum(counts)].astype(np.int64)
     return Prepared(**cat)
+
+
+def check_splits(prep: Prepared, min_samples: int = 1, datasets=None, source: str = "the data") -> None:
+    """Raises `EmptySplitError` when a split holds fewer than `min_samples` samples (one batch),
+    naming the split, each dataset's share of it and why."""
+    from gisnet_jax.errors import EmptySplitError
+
+    counts = {s: int((prep.s_split == i).sum()) for i, s in enumerate(SPLITS)}
+    short = [s for s in SPLITS if counts[s] < min_samples]
+    if not short:
+        return
+    split = short[0]
+    names = {d.id: f"{d.location} {d.period}" for d in datasets or ()}
+    ds_of_sample = np.asarray(prep.row_ds)[np.asarray(prep.s_row)]
+    parts = []
+    for ds in np.unique(np.asarray(prep.row_ds)):
+        rows = np.asarray(prep.row_ds) == ds
+        n_veh = len(np.unique(np.asarray(prep.row_vid)[rows]))
+        n = int(((ds_of_sample == ds) & (prep.s_split == SPLITS.index(split))).sum())
+        parts.append(f"dataset {int(ds)}" + (f" ({names[int(ds)]})" if int(ds) in names else "")
+                     + f": {n:,} from {n_veh:,} vehicles")
+    need = "any" if min_samples <= 1 else f"at least {min_samples:,}, one batch"
+    raise EmptySplitError(
+        f"{source}: the {split} split holds {counts[split]:,} samples (need {need}); "
+        + "; ".join(parts or ["no dataset"])
+        + ". Each dataset is split by vehicle id (70/10/20 of its largest id) and a sample needs 3 s of history "
+        "and a frame after t, so too few vehicles, or a file cut short, leave a split empty; give more data "
+        "(or a smaller --batch-size)")
 
 
 def _build_one(d: RawDataset, options: ProtocolOptions, chunk: int) -> dict:

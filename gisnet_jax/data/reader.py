@@ -22,6 +22,7 @@ import gzip
 import io
 import re
 import zipfile
+import zlib
 from collections import Counter
 from pathlib import Path
 
@@ -145,6 +146,80 @@ def find_data_files(path: str | Path, report: ReadReport | None = None) -> list[
 # ----------------------------------------------------------------------------------------
 # parsing
 
+# what a cut-off or damaged archive raises while it is read (gzip.BadGzipFile is an OSError)
+_ARCHIVE_ERRORS = (EOFError, zlib.error, zipfile.BadZipFile, gzip.BadGzipFile)
+_CUT_OFF = "complete rows; the file looks cut off (an interrupted copy or download?): copy it again"
+
+
+class _Stream(io.RawIOBase):
+    """The decompressed bytes of a data file, remembering the last byte and counting lines,
+    so that a file that ends in the middle of a row is told from a complete one."""
+
+    def __init__(self, path: Path):
+        name = path.name.lower()
+        if name.endswith(".gz"):
+            self.f = gzip.open(path, "rb")
+        elif name.endswith(".zip"):
+            z = zipfile.ZipFile(path)
+            self.f = z.open([m for m in z.namelist() if not m.endswith("/")][0])
+        else:
+            self.f = open(path, "rb")
+        self.last, self.lines = b"", 0
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        data = self.f.read(len(b))
+        n = len(data)
+        b[:n] = data
+        if n:
+            self.last = data[-1:]
+            self.lines += data.count(b"\n")
+        return n
+
+    def drain(self) -> None:
+        """Reads what is left (raising what a damaged archive raises)."""
+        while self.readinto(bytearray(1 << 22)):
+            pass
+
+    def close(self) -> None:
+        self.f.close()
+        super().close()
+
+
+def _read_table(path: Path, lenient: bool, report: ReadReport | None, **kw) -> pd.DataFrame:
+    """pd.read_csv over `_Stream(path)`: a damaged archive and a last row without its line
+    break are `NGSIMFormatError`s (`lenient`: the rows read up to the damage are kept, and
+    ``report.notes`` says so)."""
+    try:
+        stream = _Stream(path)
+    except _ARCHIVE_ERRORS + (OSError,) as e:
+        raise NGSIMFormatError(path, f"cannot be opened: {e}", expected="a readable file") from None
+    with stream:
+        try:
+            try:
+                df = pd.read_csv(io.BufferedReader(stream, 1 << 22), **kw)
+            except (ValueError, pd.errors.ParserError):
+                # a cut-off file is named as such, not by the half row or number it ends with
+                stream.drain()
+                if stream.last not in (b"\n", b"\r", b""):
+                    raise NGSIMFormatError(path, "the last line ends without a line break", line=stream.lines + 1,
+                                           expected=_CUT_OFF) from None
+                raise
+        except _ARCHIVE_ERRORS as e:
+            raise NGSIMFormatError(path, f"damaged or cut-off compressed data after line {stream.lines:,} ({e})",
+                                   expected=_CUT_OFF.replace("rows", "archives")) from None
+        if stream.last not in (b"\n", b"\r", b""):
+            if not lenient:
+                raise NGSIMFormatError(path, "the last line ends without a line break", line=stream.lines + 1,
+                                       expected=_CUT_OFF)
+            df = df.iloc[:-1]
+            if report is not None:
+                report.rows_dropped["cut_off_last_row"] += 1
+                report.notes.append(f"{path.name}: dropped its last line ({stream.lines + 1:,}), which is cut off")
+    return df
+
 
 def _first_bad_numeric(path: Path, usecols, names, header, sep, line_offset):
     """Finds the first non-numeric value by re-reading the used columns as text."""
@@ -161,44 +236,88 @@ def _first_bad_numeric(path: Path, usecols, names, header, sep, line_offset):
     return None
 
 
-def _read_raw_text(path: Path) -> pd.DataFrame:
+def _fields_error(path: Path, e: Exception, expected: str):
+    m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
+    if m:
+        return NGSIMFormatError(path, f"{m.group(3)} fields", line=int(m.group(2)), expected=expected)
+    return NGSIMFormatError(path, f"cannot be parsed: {str(e).strip().splitlines()[0]}")
+
+
+def _read_raw_text(path: Path, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
     first = _first_line(path)
     if not first.strip():
-        raise NGSIMFormatError(path, "empty file", expected="18 whitespace-separated columns per line")
+        raise NGSIMFormatError(path, "empty file", expected="rows of 18 whitespace-separated columns")
     n = len(first.split())
     if n != 18:
         raise NGSIMFormatError(path, f"{n} columns", line=1, expected="18 whitespace-separated columns "
                                "(Vehicle_ID ... Time_Headway) of the raw NGSIM format")
     names = list(_RAW_USE)
+    cols = list(_RAW_USE.values())
+    if lenient:
+        return _lenient(path, report, dict(sep=r"\s+", header=None), cols, names, line_offset=1)
     try:
         # All 18 columns are parsed (as fast as a column subset here) so that a row with extra
         # fields is an error rather than silently cut; only the used ones are kept.
-        df = pd.read_csv(path, sep=r"\s+", header=None, dtype=np.float64)[list(_RAW_USE.values())]
-    except pd.errors.ParserError as e:
-        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
-        if m:
-            raise NGSIMFormatError(path, f"{m.group(3)} columns", line=int(m.group(2)),
-                                   expected="18 columns like the first line") from None
-        raise NGSIMFormatError(path, f"cannot be parsed: {e}") from None
-    except ValueError:
-        err = _first_bad_numeric(path, list(_RAW_USE.values()), names, None, r"\s+", 1)
-        if err:
-            raise err from None
+        df = _read_table(path, False, report, sep=r"\s+", header=None, dtype=np.float64)[cols]
+    except NGSIMFormatError:
         raise
+    except pd.errors.ParserError as e:
+        raise _fields_error(path, e, "18 fields like the first line") from None
+    except ValueError as e:
+        err = _first_bad_numeric(path, list(range(18)), list(RAW_COLUMN_NAMES), None, r"\s+", 1)
+        raise (err or NGSIMFormatError(path, f"cannot be parsed: {e}")) from None
     df.columns = names
     missing = np.flatnonzero(df["Time_Headway"].isna().to_numpy())
     if len(missing):
-        raise NGSIMFormatError(path, "too few columns", line=int(missing[0]) + 1, expected="18 columns")
+        raise NGSIMFormatError(path, "too few fields", line=int(missing[0]) + 1, expected="18 fields")
     return df.drop(columns="Time_Headway")
+
+
+def _file_line(row: int, line_offset: int, skipped: list[int]) -> int:
+    """The file line of the `row`-th row read, given the (sorted) lines the parser skipped."""
+    line = row + line_offset
+    for s in skipped:
+        if s > line:
+            break
+        line += 1
+    return line
+
+
+def _lenient(path: Path, report: ReadReport, kw: dict, use, names, line_offset: int) -> pd.DataFrame:
+    """--lenient: rows with too many or too few fields or a non-numeric or non-finite value are
+    skipped and counted (``report.rows_dropped["malformed_row"]``, the first lines in the notes)."""
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", pd.errors.ParserWarning)
+        raw = _read_table(path, True, report, dtype=str, on_bad_lines="warn", **kw)
+    long_lines = sorted(int(m) for w in caught for m in re.findall(r"[Ll]ine (\d+)", str(w.message)))
+    raw = raw[use]
+    raw.columns = names
+    num = [c for c in names if c != "Location"]
+    df = raw.copy()
+    for c in num:
+        df[c] = pd.to_numeric(raw[c], errors="coerce")
+    bad = ~np.isfinite(df[num].to_numpy(np.float64)).all(axis=1)
+    if "Location" in df:
+        bad |= df["Location"].isna().to_numpy()
+    lines = sorted(long_lines + [_file_line(int(i), line_offset, long_lines) for i in np.flatnonzero(bad)[:5]])
+    n = len(long_lines) + int(bad.sum())
+    if n:
+        report.rows_dropped["malformed_row"] += n
+        report.notes.append(f"{path.name}: skipped {n:,} malformed rows (--lenient), first at line(s) "
+                            f"{', '.join(str(int(x)) for x in lines[:5])}")
+    df = df[~bad]
+    return df.drop(columns=[c for c in ("Time_Headway",) if c in df])
 
 
 _CANON = {c.lower(): c for c in RAW_COLUMN_NAMES + ("Location",)}
 
 
-def _read_csv(path: Path) -> pd.DataFrame:
+def _read_csv(path: Path, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
     first = _first_line(path)
     if not first.strip():
-        raise NGSIMFormatError(path, "empty file", expected="a header line and data rows")
+        raise NGSIMFormatError(path, "empty file", expected="a CSV header line (Vehicle_ID, ...) and data rows")
     header = [h.strip().strip('"') for h in first.strip().split(",")]
     lower = {h.lower(): h for h in header}
     if "vehicle_id" not in lower:
@@ -213,23 +332,31 @@ def _read_csv(path: Path) -> pd.DataFrame:
                                expected="at least Vehicle_ID, Frame_ID or Global_Time, Local_X, Local_Y, Lane_ID")
     use = [lower[c] for c in ("vehicle_id", "frame_id", "global_time", "local_x", "local_y", "lane_id", "location")
            if c in lower]
-    dtypes = {c: (str if c.lower() == "location" else np.float64) for c in use}
-    try:
-        df = pd.read_csv(path, usecols=use, dtype=dtypes, engine="c")
-    except pd.errors.ParserError as e:
-        m = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
-        if m:
-            raise NGSIMFormatError(path, f"{m.group(3)} columns", line=int(m.group(2)),
-                                   expected=f"{len(header)} columns like the header") from None
-        raise NGSIMFormatError(path, f"cannot be parsed: {e}") from None
-    except ValueError:
-        num = [c for c in use if c.lower() != "location"]
-        err = _first_bad_numeric(path, num, num, 0, ",", 2)
-        if err:
-            raise err from None
-        raise
+    # The header's last column is read too: a row with too few fields leaves it empty.
+    last = header[-1]
+    names = use + ([last] if last not in use else [])
+    if lenient:
+        df = _lenient(path, report, dict(header=0), names, names, line_offset=2)
+    else:
+        dtypes = {c: ("category" if c.lower() == "location" or c == last and c not in use else np.float64)
+                  for c in names}
+        try:
+            df = _read_table(path, False, report, usecols=names, dtype=dtypes, engine="c")
+        except NGSIMFormatError:
+            raise
+        except pd.errors.ParserError as e:
+            raise _fields_error(path, e, f"{len(header)} fields like the header") from None
+        except ValueError as e:
+            num = [c for c in use if c.lower() != "location"]
+            err = _first_bad_numeric(path, num, num, 0, ",", 2)
+            raise (err or NGSIMFormatError(path, f"cannot be parsed: {e}")) from None
+        short = np.flatnonzero(df[last].isna().to_numpy())
+        if len(short):
+            raise NGSIMFormatError(path, f"too few fields (no {last})", line=int(short[0]) + 2,
+                                   expected=f"{len(header)} fields like the header")
     if len(df) == 0:
-        raise NGSIMFormatError(path, "empty file: a header but no data rows", expected="data rows")
+        raise NGSIMFormatError(path, "a header but no data rows", expected="data rows below the header")
+    df = df[use]
     df.columns = [_CANON[c.lower()] for c in df.columns]
     return df
 
@@ -238,14 +365,16 @@ def _check_values(path: Path, df: pd.DataFrame, line_offset: int) -> None:
     for c in ("Vehicle_ID", "Frame_ID", "Local_X", "Local_Y", "Lane_ID"):
         if c not in df:
             continue
-        bad = np.flatnonzero(~np.isfinite(df[c].to_numpy()))
+        v = df[c].to_numpy()
+        bad = np.flatnonzero(~np.isfinite(v))
         if len(bad):
-            raise NGSIMFormatError(path, "missing value", line=int(bad[0]) + line_offset, column=c,
-                                   expected="a number in every row")
+            what = "missing value" if np.isnan(v[bad[0]]) else f"non-finite value {v[bad[0]]}"
+            raise NGSIMFormatError(path, what, line=int(df.index[bad[0]]) + line_offset, column=c,
+                                   expected="a finite number in every row")
     lane = df["Lane_ID"].to_numpy()
     bad = np.flatnonzero((lane < 1) | (lane > MAX_LANE) | (lane != np.round(lane)))
     if len(bad):
-        raise NGSIMFormatError(path, f"lane {lane[bad[0]]:g} out of range", line=int(bad[0]) + line_offset,
+        raise NGSIMFormatError(path, f"lane {lane[bad[0]]:g} out of range", line=int(df.index[bad[0]]) + line_offset,
                                column="Lane_ID", expected=f"an integer lane 1..{MAX_LANE} (1 = leftmost)")
     # Units: NGSIM lanes are about 12 ft wide; in metres they are about 3.7 apart.
     x = df["Local_X"].to_numpy()
@@ -360,16 +489,23 @@ def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, 
     return vid, frame, x, y, lane
 
 
-def _read_file(path: Path, report: ReadReport, strict: bool) -> list[RawDataset]:
+def _read_file(path: Path, report: ReadReport, strict: bool, lenient: bool) -> list[RawDataset]:
     first = _first_line(path)
+    if not first.strip():
+        raise NGSIMFormatError(path, "empty file", expected="NGSIM data: raw rows of 18 whitespace-separated columns, "
+                               "or a CSV header line (Vehicle_ID, ...) and data rows")
     is_csv = "vehicle_id" in first.lower()
-    df = _read_csv(path) if is_csv else _read_raw_text(path)
+    df = (_read_csv if is_csv else _read_raw_text)(path, lenient, report)
     line_offset = 2 if is_csv else 1
     report.files.append({"path": str(path), "format": "csv" if is_csv else "raw", "rows": len(df),
                          "line_offset": line_offset})
     report.rows_read += len(df)
     if "Location" in df:
-        loc = df["Location"].map(_normalise_location)
+        empty = np.flatnonzero(df["Location"].isna().to_numpy())
+        if len(empty):
+            raise NGSIMFormatError(path, "missing value", line=int(empty[0]) + line_offset, column="Location",
+                                   expected="a location in every row (us-101, i-80, or another site's name)")
+        loc = df["Location"].astype(str).map(_normalise_location)
         other = ~loc.isin(["us-101", "i-80"]).to_numpy()
         if other.any():
             report.rows_dropped["other_location"] += int(other.sum())
@@ -398,17 +534,20 @@ def _read_file(path: Path, report: ReadReport, strict: bool) -> list[RawDataset]
     return out
 
 
-def read_ngsim(path: str | Path, strict: bool = False) -> tuple[list[RawDataset], ReadReport]:
+def read_ngsim(path: str | Path, strict: bool = False, lenient: bool = False) -> tuple[list[RawDataset], ReadReport]:
     """Reads every NGSIM file at `path` (a file or a folder) into per-period datasets.
 
     Anomalies inside valid data (exact duplicate rows, repeated (vehicle, frame) keys, tracks
     with gaps, other locations) are dropped and counted in ``report.rows_dropped``; with
-    ``strict=True`` they raise `DataAnomalyError`. Structural problems raise `NGSIMFormatError`.
+    ``strict=True`` they raise `DataAnomalyError`. Structural problems (a row with too few or
+    too many fields, a non-numeric or non-finite value, a damaged archive, a last line cut off)
+    raise `NGSIMFormatError`; with ``lenient=True`` such rows are skipped and counted instead
+    (``rows_dropped["malformed_row"]``, ``["cut_off_last_row"]``, where in ``report.notes``).
     """
     report = ReadReport()
     datasets = []
     for f in find_data_files(path, report):
-        datasets.extend(_read_file(f, report, strict))
+        datasets.extend(_read_file(f, report, strict, lenient))
     # Number unknown periods after the six known ones; refuse two sources for one period.
     used = {}
     next_id = 7

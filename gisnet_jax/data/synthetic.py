@@ -7,7 +7,9 @@ stop-and-go waves really occur. Everything is in feet and seconds at 10 Hz, like
 
 The output files have the 18 whitespace-separated columns of the US DOT raw files
 (Vehicle_ID ... Time_Headway) and a period name such as
-``trajectories-0750am-0805am.txt``, so the reader treats them like real ones.
+``trajectories-0750am-0805am.txt``, so the reader treats them like real ones; or, with
+``format="combined"``, all periods in one CSV of the portal's 25 columns with rows of other
+sites mixed in.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import pandas as pd
 
 from gisnet_jax.io import write_atomic_text
 
-__all__ = ["SimConfig", "simulate", "write_raw", "make_synthetic", "PERIOD_FILES"]
+__all__ = ["SimConfig", "simulate", "write_raw", "write_combined", "make_synthetic", "PERIOD_FILES", "COMBINED_FILE"]
 
 DT = 0.1  # s, NGSIM frame period
 LANE_WIDTH = 12.0  # ft
@@ -326,14 +328,64 @@ def write_raw(df: pd.DataFrame, path: str | os.PathLike) -> Path:
     return write_atomic_text(Path(path), text)
 
 
+# The combined CSV of the US DOT portal: 25 columns with a header, every site in one file.
+COMBINED_COLUMNS = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
+                    "Global_Y", "v_length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "O_Zone", "D_Zone",
+                    "Int_ID", "Section_ID", "Direction", "Movement", "Preceding", "Following", "Space_Headway",
+                    "Time_Headway", "Location"]
+COMBINED_FILE = "Next_Generation_Simulation__NGSIM__Vehicle_Trajectories_and_Supporting_Data.csv"
+_OTHER_SITES = ("peachtree", "lankershim")  # arterials the reader must leave out
+
+
+def write_combined(periods: list[pd.DataFrame], path: str | os.PathLike, other_sites: float = 0.33) -> Path:
+    """Writes simulated periods (`simulate`'s frames, period i = PERIOD_FILES[i]) as one
+    combined portal CSV: the 25 columns, a header, the Location of each period's site, and
+    about `other_sites` times as many rows again of two arterial sites, with lanes and
+    zones of their own. Rows are interleaved by time, as the portal's export orders them."""
+    parts = []
+    for i, df in enumerate(periods):
+        d = df.rename(columns={"v_Length": "v_length"}).copy()
+        d["Location"] = "us-101" if i < 3 else "i-80"
+        parts.append(d)
+    n_other = int(other_sites * sum(len(d) for d in parts))
+    if n_other:
+        src = parts[0]
+        for k, site in enumerate(_OTHER_SITES):
+            o = src.iloc[: n_other // len(_OTHER_SITES)].copy()
+            o["Location"] = site
+            o["Lane_ID"] = o["Lane_ID"] + 10 * (k + 1)  # lanes the freeways do not have
+            o["Int_ID"], o["Section_ID"], o["Direction"], o["Movement"] = k + 1, 2, 2, 1
+            o["O_Zone"], o["D_Zone"] = 101, 202
+            o["Global_Time"] = o["Global_Time"] + (k + 1) * 86_400_000 * 30  # other days
+            parts.append(o)
+    df = pd.concat(parts, ignore_index=True).sort_values("Global_Time", kind="stable")
+    for c in COMBINED_COLUMNS:
+        if c not in df:
+            df[c] = np.nan  # the freeways' zone, intersection and movement fields are empty
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # renamed into place when complete
+    try:
+        df[COMBINED_COLUMNS].to_csv(tmp, index=False, float_format="%.3f", lineterminator="\n", chunksize=500_000)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
 def make_synthetic(out_dir: str | os.PathLike, minutes: float = 15.0, seed: int = 0, files: int = 1,
-                   **overrides) -> list[Path]:
-    """Simulates `files` periods (at most 6) and writes them to `out_dir` under NGSIM period names."""
+                   format: str = "raw", **overrides) -> list[Path]:
+    """Simulates `files` periods (at most 6) and writes them to `out_dir`: as raw text files
+    under NGSIM period names (`format="raw"`), or as one combined portal CSV with rows of
+    other sites (`format="combined"`, `COMBINED_FILE`)."""
     if not 1 <= files <= len(PERIOD_FILES):
         raise ValueError(f"files must be 1..{len(PERIOD_FILES)}, got {files}")
+    if format not in ("raw", "combined"):
+        raise ValueError(f"format must be raw or combined, got {format!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = SimConfig(minutes=minutes, seed=seed, **overrides)
+    if format == "combined":
+        return [write_combined([simulate(cfg, period=p) for p in range(files)], out / COMBINED_FILE)]
     paths = []
     for p in range(files):
         paths.append(write_raw(simulate(cfg, period=p), out / PERIOD_FILES[p]))

@@ -11,20 +11,27 @@ from gisnet_jax.data.cache import prepare
 from gisnet_jax.data.synthetic import make_synthetic
 from gisnet_jax.config import Config
 
-__all__ = ["default_cache_root", "load_data", "batch_spec"]
+__all__ = ["default_cache_root", "cache_dir_for", "load_data", "batch_spec"]
 
 
 def default_cache_root() -> Path:
     return Path(os.environ.get("GISNET_CACHE", Path.home() / ".cache" / "gisnet_jax"))
 
 
-def load_data(config: Config, log=print):
-    """Prepared data of the run: `config.data.data_dir`, or the synthetic default (generated once)."""
+def cache_dir_for(data_dir: str | Path) -> Path:
+    """Where the prepared data of `data_dir` are cached, by training and by prepare_ngsim."""
+    src = Path(data_dir).expanduser().resolve()
+    tag = hashlib.sha1(str(src).encode()).hexdigest()[:8]  # same-named folders stay apart
+    return default_cache_root() / "prepared" / f"{src.name or 'data'}-{tag}"
+
+
+def load_data(config: Config, log=print, min_split: int | None = None):
+    """Prepared data of the run: `config.data.data_dir`, or the synthetic default (generated once).
+    Every split must hold `min_split` samples (default: one batch of the run; 0: no check)."""
     data = config.data
     if data.data_dir:
         src = Path(data.data_dir).expanduser()
-        tag = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:8]  # same-named folders stay apart
-        cache = default_cache_root() / "prepared" / f"{src.resolve().name or 'data'}-{tag}"
+        cache = cache_dir_for(src)
         data_desc = str(src)
     else:
         tag = f"synthetic-us101-{data.synthetic_minutes:g}min-seed{data.synthetic_seed}"
@@ -34,7 +41,9 @@ def load_data(config: Config, log=print):
             make_synthetic(src, minutes=data.synthetic_minutes, seed=data.synthetic_seed)
         cache = src.parent / "prepared"
         data_desc = f"synthetic US-101-like traffic ({data.synthetic_minutes:g} min, seed {data.synthetic_seed})"
-    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.train.batch_size, log=log)
+    min_split = config.train.batch_size if min_split is None else min_split
+    prep, manifest = prepare(src, cache, config.protocol(), batch_size=config.train.batch_size, log=log,
+                             min_split=min_split, any_reading=True)
     return prep, manifest, data_desc
 
 

@@ -236,7 +236,7 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
         raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
     config, model, variables, checkpoint = load_run(workdir)
     data_config = config.replace(data_dir=data_dir) if data_dir else config
-    prep, _, data_desc = load_data(data_config, log=log)
+    prep, _, data_desc = load_data(data_config, log=log, min_split=0)  # the split scored is checked below
     spec = batch_spec(prep, config.train.eval_batch_size)
     idx = prep.split_indices(split)
     if len(idx) == 0:
