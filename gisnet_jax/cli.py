@@ -15,23 +15,33 @@ __all__ = ["run_cli", "add_config_flags", "config_from_args", "given_fields", "f
 
 def run_cli(main, argv=None) -> int:
     """Runs `main(argv)`; library errors print one line and exit 2, Ctrl-C exits 130 with
-    the command that resumes."""
+    what it saved and the command that resumes."""
     interrupts.install()
     try:
         main(argv)
     except GisnetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         args = sys.argv[1:] if argv is None else list(argv)
         cmd = " ".join(shlex.quote(x) for x in ["python", "-m", _module_name(), *args])
-        print(f"interrupted; run the same command to resume from the last checkpoint: {cmd}", file=sys.stderr)
+        print(interrupted_message(e, cmd), file=sys.stderr)
         # Leave at once: a normal interpreter shutdown while XLA is still compiling on its own
         # threads crashed (exit 139). Checkpoint writes were already waited for by the loop.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(130)
     return 0
+
+
+def interrupted_message(e: KeyboardInterrupt, cmd: str) -> str:
+    """What a Ctrl-C left, in one line: the step saved and the command that resumes from it."""
+    if not isinstance(e, interrupts.Interrupted):
+        return f"interrupted; the same command starts again, reusing what was finished: {cmd}"
+    if e.saved_step is not None:
+        return f"interrupted: step {e.saved_step} is saved in {e.workdir}; the same command resumes from it: {cmd}"
+    made = f" ({e.workdir} removed)" if e.removed else ""
+    return f"interrupted before the first checkpoint: nothing saved{made}; the same command starts again: {cmd}"
 
 
 def _module_name() -> str:

@@ -11,9 +11,11 @@ early stopping), the checkpoint, and `_Progress` (a bar on a terminal, plain lin
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -24,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from gisnet_jax.data.batching import BatchSpec, epoch_order, iterate_batches
-from gisnet_jax.data.protocol import Prepared
+from gisnet_jax.data.protocol import Prepared, check_splits
 from gisnet_jax.errors import GisnetError, TrainingDivergedError
 from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_to_m, rmse_table_md
-from gisnet_jax.interrupts import raise_if_interrupted
+from gisnet_jax import interrupts
+from gisnet_jax.interrupts import Interrupted, raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
 from gisnet_jax.config import Config
 from gisnet_jax.models.factory import create_model
@@ -40,7 +43,7 @@ from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recomp
 from gisnet_jax.training.workdir import (check_workdir_config, initial_variables, record_extension, result_record,
                                          truncate_metrics, write_run_config)
 
-__all__ = ["Run", "train_and_evaluate", "train_loop"]
+__all__ = ["Run", "train_and_evaluate", "train_loop", "latest_saved_step"]
 
 LOG_EVERY = 25  # steps between loss summaries in metrics.jsonl
 
@@ -72,15 +75,38 @@ def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress:
     `on_step(step, metrics)`, if given, is called after every training step. `devices`: split
     each batch across this many devices (default: every device of every process when several
     processes run, else one); see `gisnet_jax.training.sharding`.
+
+    A Ctrl-C (SIGINT) while it trains finishes the step, saves it and raises `Interrupted`
+    with that step; one before the first checkpoint removes the workdir it made.
     """
-    t_start = time.perf_counter()
     workdir = Path(workdir)
+    existed = workdir.exists()
+    try:
+        return _train_and_evaluate(config, workdir, log, progress, on_step, devices)
+    except Interrupted:
+        raise
+    except KeyboardInterrupt:
+        step = latest_saved_step(workdir)
+        removed = step is None and not existed and workdir.exists() and jax.process_count() == 1
+        if removed:
+            shutil.rmtree(workdir, ignore_errors=True)
+        raise Interrupted(step, workdir, removed) from None
+
+
+def latest_saved_step(workdir: Path) -> int | None:
+    """The step of the workdir's latest complete checkpoint (None: none)."""
+    steps = [int(d.name) for d in (Path(workdir) / "checkpoints" / "latest").glob("*") if d.name.isdigit()]
+    return max(steps, default=None)
+
+
+def _train_and_evaluate(config: Config, workdir: Path, log, progress: bool, on_step, devices) -> dict:
+    t_start = time.perf_counter()
     mode = check_workdir_config(workdir, config)
     if mode == "resume" and (workdir / "results.json").exists():
         log(f"{workdir} holds this run, finished: reusing its results.json (a larger --max-steps or --epochs "
             "trains it further; a new --workdir trains anew)")
         return json.loads((workdir / "results.json").read_text())
-    log({"new": "workdir:", "resume": "resuming the run in", "extend": "extending the run in"}[mode] + f" {workdir}")
+    log({"new": "workdir:", "resume": "workdir (this run's):", "extend": "extending the run in"}[mode] + f" {workdir}")
     mcfg, tc = config.model, config.train
     model = create_model(mcfg)
     prep, data_desc = _load_data_once(config, log)
@@ -88,8 +114,7 @@ def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress:
     mesh = _mesh(tc.batch_shards, spec, devices)
     primary = jax.process_index() == 0
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
-    if len(train_idx) == 0 or len(test_idx) == 0:
-        raise GisnetError(f"the data give {len(train_idx)} training and {len(test_idx)} test samples; need both")
+    check_splits(prep, tc.batch_size, source=data_desc)  # also a cache prepared for a smaller batch
     total = total_steps(tc, len(plan_global_batches(prep.nbr_counts(), epoch_order(train_idx, tc.seed, 0, True),
                                                     spec, tc.batch_shards)))
     tx = make_optimizer(tc, total)
@@ -189,6 +214,8 @@ def _resume(run: Run, state, mode: str):
              "best_by": None}
     state, meta = run.store.restore_or_init(state)
     if meta is None:
+        if mode != "new":
+            run.log("no checkpoint of this run yet: starting at step 0")
         return state, fresh
     if mode == "extend":  # the early stop of the shorter run does not bind the longer one
         meta.update(stopped=False, bad_evals=0)
@@ -219,43 +246,76 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     batches = _Batches(run)
     out = _Progress(run, step, progress)
     window = []
-    try:
-        while step < run.total:
-            raise_if_interrupted()  # a Ctrl-C that something swallowed (see gisnet_jax/interrupts.py)
-            state, m = train_step(state, batches.next(meta))
-            step += 1
-            window.append(m)
-            if on_step is not None:
-                on_step(step, m)
-            evaluate = step % cfg.eval_every == 0 or step == run.total
-            if not (evaluate or step % LOG_EVERY == 0):
-                continue
-            rec = _summarise(run, window, step, meta, out)
-            window = []
-            stop = False
-            if evaluate:
-                state, val = validator(state, step)
-                improved, stop = _judge(meta, _criterion(meta, val), step, cfg.patience,
-                                        _may_be_best(meta, step, run.total))
-                rec.update(val_rmse_m=[round(float(x), 4) for x in val["rmse_m"]],
-                           val_mean_rmse_m=round(float(np.mean(val["rmse_m"])), 4),
-                           val_geomean_rmse_m=round(geometric_mean(val["rmse_m"]), 4))
-                if "nll" in val:
-                    rec["val_nll_m"] = [round(float(x), 4) for x in val["nll"]]
-                if "maneuver_accuracy" in val:
-                    acc = val["maneuver_accuracy"]
-                    rec.update(val_lat_accuracy=round(acc["lateral"], 4), val_lon_accuracy=round(acc["longitudinal"], 4))
-                run.store.save(step, state, meta, best=improved)
-                out.evaluation(step, rec, improved)
-            if run.primary:
-                append_jsonl(run.metrics_path, rec)
-            if stop:
-                run.log(f"early stopping at step {step}: no validation improvement in {cfg.patience} evaluations")
-                break
-    finally:
-        out.close()
-        run.store.wait()
+    saved = step if step > 0 else None  # the step the latest checkpoint holds
+    # A process alone saves on Ctrl-C; of several, one would wait for the others' saves forever.
+    alone = jax.process_count() == 1
+    with interrupts.deferred(alone):
+        try:
+            while step < run.total:
+                if interrupts.pending():  # also a Ctrl-C that something swallowed (gisnet_jax/interrupts.py)
+                    if not alone:
+                        raise KeyboardInterrupt
+                    _save_and_stop(run, step, state, meta, saved)
+                state, m = _one_step(train_step, state, batches, meta)
+                step += 1
+                window.append(m)
+                if on_step is not None:
+                    on_step(step, m)
+                evaluate = step % cfg.eval_every == 0 or step == run.total
+                if not (evaluate or step % LOG_EVERY == 0):
+                    continue
+                rec = _summarise(run, window, step, meta, out)
+                window = []
+                stop = False
+                if evaluate:
+                    state, val = validator(state, step)
+                    improved, stop = _judge(meta, _criterion(meta, val), step, cfg.patience,
+                                            _may_be_best(meta, step, run.total))
+                    rec.update(_val_record(val))
+                    run.store.save(step, state, meta, best=improved)
+                    saved = step
+                    out.evaluation(step, rec, improved)
+                if run.primary:
+                    append_jsonl(run.metrics_path, rec)
+                if stop:
+                    run.log(f"early stopping at step {step}: no validation improvement in {cfg.patience} evaluations")
+                    break
+        finally:
+            out.close()
+            run.store.wait()
     return state, meta
+
+
+def _one_step(train_step, state, batches, meta):
+    """One training step; the loop position in `meta` moves only with the state."""
+    position = (meta["epoch"], meta["batch"])
+    try:
+        return train_step(state, batches.next(meta))
+    except KeyboardInterrupt:
+        meta["epoch"], meta["batch"] = position
+        raise
+
+
+def _save_and_stop(run: Run, step: int, state, meta: dict, saved: int | None):
+    """Ctrl-C: saves the state after `step` (unless the latest checkpoint holds it) and raises
+    `Interrupted` with that step."""
+    if saved != step and step > 0:
+        run.store.save(step, state, meta)
+        saved = step
+    interrupts.clear()
+    raise Interrupted(saved, run.metrics_path.parent)
+
+
+def _val_record(val: dict) -> dict:
+    rec = {"val_rmse_m": [round(float(x), 4) for x in val["rmse_m"]],
+           "val_mean_rmse_m": round(float(np.mean(val["rmse_m"])), 4),
+           "val_geomean_rmse_m": round(geometric_mean(val["rmse_m"]), 4)}
+    if "nll" in val:
+        rec["val_nll_m"] = [round(float(x), 4) for x in val["nll"]]
+    if "maneuver_accuracy" in val:
+        acc = val["maneuver_accuracy"]
+        rec.update(val_lat_accuracy=round(acc["lateral"], 4), val_lon_accuracy=round(acc["longitudinal"], 4))
+    return rec
 
 
 class _Batches:
@@ -372,6 +432,7 @@ class _Progress:
 
     def __init__(self, run: Run, step: int, progress: bool):
         self.run, self.bar = run, None
+        self.logs = None
         if progress and sys.stderr.isatty() and run.primary:
             from tqdm.auto import tqdm
 
@@ -379,6 +440,8 @@ class _Progress:
             self.bar = tqdm(total=run.total, initial=step, desc=run.config.model.name, dynamic_ncols=True,
                             bar_format="{desc} {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}]"
                                        "{postfix}")
+            self.logs = logs_above(self.bar)
+            self.logs.__enter__()
         self.plain_every = max(LOG_EVERY, (run.total // 20) // LOG_EVERY * LOG_EVERY)
         self.t_last, self.s_last, self.sps = time.perf_counter(), step, 0.0
 
@@ -409,5 +472,36 @@ class _Progress:
             self.bar.write(line)
 
     def close(self) -> None:
+        if self.logs is not None:
+            self.logs.__exit__(None, None, None)
+            self.logs = None
         if self.bar is not None:
             self.bar.close()
+
+
+@contextlib.contextmanager
+def logs_above(bar):
+    """While the bar is shown, library log records (orbax's "Waiting for previous save", via
+    absl) and Python warnings are printed above it, whole, instead of into its line."""
+    import logging
+
+    class AboveTheBar(logging.Handler):
+        def emit(self, record):
+            try:
+                bar.write(self.format(record), file=bar.fp)
+            except Exception:  # never let a log line stop training
+                self.handleError(record)
+
+    handler = AboveTheBar()
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    loggers = [logging.getLogger(), logging.getLogger("absl")]
+    saved = [(lg, lg.handlers[:], lg.propagate) for lg in loggers]
+    logging.captureWarnings(True)
+    try:
+        loggers[0].handlers = [handler]
+        loggers[1].handlers, loggers[1].propagate = [], True
+        yield
+    finally:
+        logging.captureWarnings(False)
+        for lg, handlers, propagate in saved:
+            lg.handlers, lg.propagate = handlers, propagate
