@@ -3,15 +3,17 @@
     python -m experiments.evaluate --workdir runs/gisnet-...                      # its test split
     python -m experiments.evaluate --workdir runs/gisnet-... --data-dir ~/ngsim/i80 --split all
 
-prints the Table I layout and writes a JSON of results.json's form to --out (default
-eval-<data>-<split>.json in the workdir). The training run's results.json is never touched.
+prints the RMSE at 1-5 s beside the paper's row and writes a JSON of results.json's form to
+--out (default eval-<data>-<split>.json in the workdir) and every table beside it (.md). The training run's results.json is never touched.
 """
 
 import argparse
 import sys
+from pathlib import Path
 
 from gisnet_jax.cli import run_cli
-from gisnet_jax.evaluate import rmse_table_md
+from gisnet_jax.evaluate import rmse_summary, rmse_table_md
+from gisnet_jax.io import write_atomic_text
 from gisnet_jax.training import evaluate_workdir
 
 
@@ -25,8 +27,10 @@ def main(argv=None):
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     res, out = evaluate_workdir(a.workdir, a.data_dir, a.split, a.out, progress=not a.no_progress)
-    print(rmse_table_md([res], res["data"], res["options"]))
-    print(f"wrote {out}")
+    table = Path(out).with_suffix(".md")
+    write_atomic_text(table, rmse_table_md([res], res["data"], res["options"]))
+    print(rmse_summary([res]))
+    print(f"wrote {out} and {table} (every table)")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from gisnet_jax.cli import add_config_flags, config_from_args, run_cli
 from gisnet_jax.errors import GisnetError
+from gisnet_jax.evaluate import rmse_summary
 from gisnet_jax.training import train_and_evaluate
 
 
@@ -66,8 +67,8 @@ def main(argv=None):
         sys.stderr.flush()
         os._exit(3)  # a normal shutdown would wait for the lost processes
     if primary:
-        print(open(f"{workdir}/rmse_table.md").read())
-        print(f"results in {workdir}/results.json ({res['seconds']:.0f} s)")
+        print(rmse_summary([res]))
+        print(f"results in {workdir}/results.json, every table in {workdir}/rmse_table.md ({res['seconds']:.0f} s)")
 
 
 def _saved_batch_shards(workdir):

@@ -18,7 +18,7 @@ from gisnet_jax.models.social import GRID_ROWS
 
 __all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
            "nll_ft_to_m", "CONTEXT_GROUPS", "context_groups", "make_eval_step", "evaluate_split", "maneuver_accuracy",
-           "rmse_table_md"]
+           "rmse_table_md", "rmse_summary"]
 
 FT_TO_M = 0.3048
 HORIZONS_S = (1, 2, 3, 4, 5)
@@ -221,6 +221,19 @@ def maneuver_accuracy(confusion_lat, confusion_lon) -> dict:
             "confusion_lateral": lat.tolist(), "confusion_longitudinal": lon.tolist()}
 
 
+def rmse_summary(rows: list[dict], width: int = 100) -> str:
+    """The terminal's table (at most `width` columns): each run's RMSE at 1-5 s beside the
+    paper's row for its model; the full tables are in rmse_table.md."""
+    lines = [f"{'RMSE (m)':<44}" + "".join(f"{h:>8}" for h in ("1 s", "2 s", "3 s", "4 s", "5 s"))]
+    for r in rows:
+        name = DISPLAY.get(r["model"], r["model"])
+        if name in PUBLISHED:
+            lines.append(f"{name + ', published (Table I)':<44.44}" + "".join(f"{v:8.2f}" for v in PUBLISHED[name]))
+        label = f"{r.get('variant') or name}, this run ({r['split']}, n = {r['n_test']:,})"
+        lines.append(f"{label:<44.44}" + "".join(f"{v:8.2f}" for v in r["rmse_m"]))
+    return "\n".join(line[:width] for line in lines)
+
+
 def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
     """Table I layout: published rows, then this run's rows, clearly labelled."""
     head = "| model | source | 1 s | 2 s | 3 s | 4 s | 5 s |\n| --- | --- | --- | --- | --- | --- | --- |\n"
@@ -262,7 +275,8 @@ def rmse_table_md(rows: list[dict], data_desc: str, options: dict) -> str:
         for r in ctx:
             name = DISPLAY.get(r["model"], r["model"])
             for group, g in r["rmse_m_by_context"].items():
-                extra += f"| {name} | {group} | {g['n']:,} | " + " | ".join(f"{v:.2f}" for v in g["rmse_m"]) + " |\n"
+                cells = [f"{v:.2f}" if g["n"] else "—" for v in g["rmse_m"]]  # "—": no sample in the group
+                extra += f"| {name} | {group} | {g['n']:,} | " + " | ".join(cells) + " |\n"
     for r in rows:
         if "maneuver_accuracy" not in r:
             continue

@@ -216,10 +216,12 @@ def _uncertainty_figure(plt, prep, chosen, d, dist, path):
     plt.close(fig)
 
 
-def _curves(plt, recs, path):
+def _curves(plt, recs, path, best: int | None = None) -> int | None:
     """Left: the training loss as an RMSE over all 25 future steps, train mode (dropout on),
-    a mean over 25-step windows. Right: validation RMSE at each horizon, eval mode, best step
-    marked. Not the same quantity, so not on one axis."""
+    a mean over 25-step windows. Right: validation RMSE at each horizon, eval mode, with the
+    `best` step marked (results.json's best_step: the checkpoint the test split scored, picked
+    from unrounded values and by the run's own criterion). Not the same quantity, so not on one
+    axis. Returns the step marked."""
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
     tr = [r for r in recs if "train_rmse_m" in r]
     a1.plot([r["step"] for r in tr], [r["train_rmse_m"] for r in tr], color="tab:blue")
@@ -232,11 +234,11 @@ def _curves(plt, recs, path):
         vals = np.array([r["val_rmse_m"] for r in vs])
         for j, c in zip(range(vals.shape[1]), ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")):
             a2.plot(steps, vals[:, j], "o-", ms=3, color=c, label=f"{j + 1} s")
-        best = steps[int(np.argmin(vals.mean(1)))]
-        a2.axvline(best, color="0.4", ls="--", lw=1)
-        a2.annotate(f"best checkpoint\n(step {best})", (best, 0.55 * vals.max()), textcoords="offset points",
-                    xytext=(-4, 0), ha="right", va="center", fontsize=8, color="0.3",
-                    bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.85))
+        if best is not None:
+            a2.axvline(best, color="0.4", ls="--", lw=1)
+            a2.annotate(f"best checkpoint\n(step {best})", (best, 0.55 * vals.max()), textcoords="offset points",
+                        xytext=(-4, 0), ha="right", va="center", fontsize=8, color="0.3",
+                        bbox=dict(boxstyle="round,pad=0.2", fc="white", ec="none", alpha=0.85))
         a2.legend(title="horizon", fontsize=8, title_fontsize=8, loc="upper right")
     lo = min([r["train_rmse_m"] for r in tr], default=0)
     a1.set_ylim(0, None if not tr else min(max(r["train_rmse_m"] for r in tr), 6 * lo + 1e-9))
@@ -254,6 +256,7 @@ def _curves(plt, recs, path):
         a.grid(color="0.92")
     fig.savefig(path, dpi=130)
     plt.close(fig)
+    return best if vs else None
 
 
 def _horizons(plt, rows: dict, path, subtitle: str):
@@ -338,8 +341,11 @@ def plot_workdir(workdir: str | Path, log=print) -> list[Path]:
             written.append(target / "rmse_vs_horizon.png")
         mpath = run / "metrics.jsonl"
         if mpath.exists() and mpath.stat().st_size:
-            _curves(plt, [json.loads(x) for x in mpath.read_text().splitlines()], target / "learning_curves.png")
+            best = _curves(plt, [json.loads(x) for x in mpath.read_text().splitlines()], target / "learning_curves.png",
+                           res.get("best_step"))
             written.append(target / "learning_curves.png")
+            if best is not None:
+                log(f"{target / 'learning_curves.png'}: best checkpoint at step {best} (results.json)")
         if d is not None:
             chosen = choose_scenes(prep, d["sample_index"], d["pred"], d["fut"])
             if chosen:

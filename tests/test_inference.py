@@ -48,6 +48,7 @@ def test_a_plausible_scene_passes_and_metres_give_metres(predictor):
     ("too_fast", "a speed of 300 ft/s"),
     ("wrong_row", "30 ft ahead at t but its cell 28 is row 2"),
     ("wrong_side", "in the left lane"),
+    ("wrong_lane", "-12.0 ft to the side at t but its cell 21 is in the own lane"),
     ("side_lanes_in_metres", "median.*metres given as feet"),
     ("beyond_grid", "lie 150 ft ahead or behind"),
 ])
@@ -69,6 +70,9 @@ def test_out_of_frame_input_is_refused_with_what_looks_wrong(predictor, case, ms
         cell = np.array([2 * 13 + 2])
     elif case == "wrong_side":
         cell = np.array([0 * 13 + 8])
+    elif case == "wrong_lane":  # a left-lane neighbour given an own-lane cell
+        nbr = (hist + [-12.0, 30.0]).astype(np.float32)[None]
+        cell = np.array([1 * 13 + 8])
     elif case == "side_lanes_in_metres":
         offs = np.array([[-3.7, 40.0], [3.7, -60.0], [3.7, 75.0]], np.float32)  # metres-sized lanes, far apart
         nbr = (hist[None] + offs[:, None]).astype(np.float32)
@@ -82,6 +86,27 @@ def test_out_of_frame_input_is_refused_with_what_looks_wrong(predictor, case, ms
     # the documented escape for expert use
     out = predictor.predict_scene(hist, nbr, cell, check=False)
     assert out.shape == (25, 2)
+
+
+def test_a_missing_argument_is_named(predictor):
+    hist, nbr, _ = scene()
+    with pytest.raises(PredictorInputError, match=r"nbr_cell is missing: 1 neighbours given"):
+        predictor.predict_scene(hist, nbr)
+
+
+def test_predict_scene_takes_what_predict_takes(prepared):
+    """return_distribution=True: the one scene's mean, sigma and rho, as predict gives them."""
+    mcfg = model_config("gisnet", head="gaussian")
+    model = create_model(mcfg)
+    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
+                           small_batch(prepared[0], 8), train=False)
+    pred = Predictor(model, variables, mcfg)
+    hist, nbr, cell = scene()
+    one = pred.predict_scene(hist, nbr, cell, return_distribution=True)
+    many = pred.predict(hist[None], nbr, cell, return_distribution=True)
+    assert set(one) == {"mean", "sigma", "rho"} and one["mean"].shape == (25, 2) and one["rho"].shape == (25,)
+    for k in one:
+        np.testing.assert_array_equal(one[k], many[k][0])
 
 
 def test_shape_and_nan_checks_stay_on_without_the_frame_checks(predictor):

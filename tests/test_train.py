@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
@@ -258,15 +259,27 @@ def test_predictor_matches_training_forward_pass_and_checks_input(run_a, synth_d
         pred.predict_scene(h, side, np.array([2, 5, 30, 33]))
 
 
-def test_plots_of_a_run(run_a, monkeypatch):
+def test_plots_of_a_run(run_a, monkeypatch, tmp_path):
     from gisnet_jax.data.errors import GisnetError
     from gisnet_jax.plots import plot_workdir
 
-    wd, _ = run_a
-    written = plot_workdir(wd, log=lambda *a: None)
+    wd, res = run_a
+    lines = []
+    written = plot_workdir(wd, log=lines.append)
     names = sorted(p.name for p in written)
     assert names == ["learning_curves.png", "rmse_vs_horizon.png", "trajectories.png"]
     assert all(p.stat().st_size > 10_000 for p in written)
+    assert any(f"best checkpoint at step {res['best_step']} (results.json)" in x for x in lines), lines
+    # the step marked is the run's own record, not one recomputed from the rounded curve
+    other = tmp_path / "copy"
+    shutil.copytree(wd, other)
+    steps = [json.loads(x)["step"] for x in (wd / "metrics.jsonl").read_text().splitlines() if "val_rmse_m" in x]
+    record = json.loads((other / "results.json").read_text())
+    record["best_step"] = next(s for s in steps if s != res["best_step"])
+    (other / "results.json").write_text(json.dumps(record))
+    lines = []
+    plot_workdir(other, log=lines.append)
+    assert any(f"best checkpoint at step {record['best_step']} (results.json)" in x for x in lines), lines
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     with pytest.raises(GisnetError, match=r"pip install -e '\.\[plot\]'"):
         plot_workdir(wd)
