@@ -3,6 +3,7 @@ results (docs/results.md, and README's results table) from the sweeps' JSON in r
 
     python -m experiments.write_docs                                        # both, from results/*.json
     python -m experiments.write_docs --sweep synthetic=runs/sweep-synthetic # take a sweep's ablation.json first
+    python -m experiments.write_docs --bench bench.json                     # and experiments.bench's figures
 
 No figure in the results is typed by hand: each is read from results/<name>.json, a copy of
 a sweep's ablation.json (which records its command, date and commit). tests/test_docs.py
@@ -32,6 +33,8 @@ SCRIPTS = ("train_ngsim", "ablation", "evaluate", "prepare_ngsim", "make_synthet
 SWEEPS = {"synthetic": "the embedded synthetic default (5 simulated minutes of US-101-like traffic)",
           "us101": "the real US-101 slice (../shared/ngsim, 370 vehicles)"}
 README_START, README_END = "<!-- results table: python -m experiments.write_docs -->", "<!-- end of results table -->"
+BENCH_START, BENCH_END = "<!-- benchmark: python -m experiments.write_docs -->", "<!-- end of benchmark -->"
+BENCH = RESULTS / "bench" / "bench.json"  # experiments.bench's figures, copied by --bench
 
 
 def script_help(name: str) -> str:
@@ -108,11 +111,43 @@ def results_doc(sweeps: dict) -> str:
         "docs/protocol.md; the per-seed figures are in the JSON files.", ""])
 
 
-def readme_with_table(readme: str, sweeps: dict) -> str:
-    pattern = re.compile(re.escape(README_START) + ".*?" + re.escape(README_END), re.S)
+def bench_table(b: dict) -> str:
+    """README's benchmark block from bench.json."""
+    lines = [f"{b['date']}, {b['machine']}, JAX {b['jax']} on {b['backend']}; `{b.get('command', 'python -m experiments.bench')}`:",
+             "", "| figure | value |", "| --- | --- |",
+             f"| training, {b['model']}, batch {b['batch']}, {b['nbrs_per_scene']} neighbours, one device | "
+             f"{b['train_samples_per_s']:,.0f} samples/s |"]
+    for n, v in b.get("train_samples_per_s_devices", {}).items():
+        if n != "1":
+            lines.append(f"| the same on {n} CPU devices | {v:,.0f} samples/s |")
+    lines += [f"| one scene through the predictor, p50 / p99 | {b['infer_latency_ms_p50']} / "
+              f"{b['infer_latency_ms_p99']} ms |",
+              f"| batches of 1,024 scenes | {b['infer_samples_per_s_b1024']:,.0f} scenes/s |"]
+    for key, what in (("prepare", "the six raw files"), ("prepare_combined", "the same traffic as one combined CSV")):
+        if f"{key}_seconds" in b:
+            lines.append(f"| preparing {what} ({b[f'{key}_input_gb']} GB, {b[f'{key}_rows']:,} rows) | "
+                         f"{b[f'{key}_seconds']} s, peak {b[f'{key}_peak_rss_mb']:,} MB |")
+    for k, v in b.get("speedup_vs_torch", {}).items():
+        lines.append(f"| against the PyTorch eager reference: {k} | ×{v} |")
+    return "\n".join(lines) + "\n"
+
+
+def _replace_block(readme: str, start: str, end: str, body: str) -> str:
+    pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
     if not pattern.search(readme):
-        raise GisnetError(f"README.md has no results block ({README_START} ... {README_END})")
-    return pattern.sub(lambda _: f"{README_START}\n{results_table(sweeps)}{README_END}", readme)
+        raise GisnetError(f"README.md has no generated block ({start} ... {end})")
+    return pattern.sub(lambda _: f"{start}\n{body}{end}", readme)
+
+
+def readme_with_table(readme: str, sweeps: dict, bench: dict | None = None) -> str:
+    readme = _replace_block(readme, README_START, README_END, results_table(sweeps))
+    if bench is not None:
+        readme = _replace_block(readme, BENCH_START, BENCH_END, bench_table(bench))
+    return readme
+
+
+def load_bench() -> dict | None:
+    return json.loads(BENCH.read_text()) if BENCH.exists() else None
 
 
 def main(argv=None):
@@ -120,7 +155,13 @@ def main(argv=None):
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sweep", action="append", default=[], metavar="NAME=DIR",
                    help="copy DIR/ablation.json to results/NAME.json first")
+    p.add_argument("--bench", metavar="FILE", help="copy experiments.bench's FILE (bench.json) to results/bench/ first")
     a = p.parse_args(argv)
+    if a.bench:
+        if not Path(a.bench).exists():
+            raise GisnetError(f"--bench {a.bench}: no such file (python -m experiments.bench writes bench.json)")
+        BENCH.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(a.bench, BENCH)
     for item in a.sweep:
         name, _, folder = item.partition("=")
         src = Path(folder) / "ablation.json"
@@ -132,8 +173,10 @@ def main(argv=None):
     sweeps = load_sweeps()
     (ROOT / "docs" / "results.md").write_text(results_doc(sweeps))
     readme = ROOT / "README.md"
-    readme.write_text(readme_with_table(readme.read_text(), sweeps))
-    print(f"wrote docs/cli.md, docs/results.md and README's results table ({', '.join(sweeps) or 'no sweeps'})")
+    bench = load_bench()
+    readme.write_text(readme_with_table(readme.read_text(), sweeps, bench))
+    print(f"wrote docs/cli.md, docs/results.md and README's results table ({', '.join(sweeps) or 'no sweeps'})"
+          + (f" and benchmark ({BENCH.relative_to(ROOT)})" if bench else ""))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@ table from results/*.json, every figure read from the sweeps' JSON."""
 import json
 from pathlib import Path
 
-from experiments.write_docs import README_END, README_START, load_sweeps, readme_with_table, results_doc, results_table
+from experiments.write_docs import (BENCH_END, BENCH_START, README_END, README_START, bench_table, load_bench,
+                                    load_sweeps, readme_with_table, results_doc, results_table)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -13,8 +14,22 @@ def test_results_md_and_the_readme_table_are_what_the_command_writes():
     sweeps = load_sweeps()
     assert (ROOT / "docs" / "results.md").read_text() == results_doc(sweeps), "run: python -m experiments.write_docs"
     readme = (ROOT / "README.md").read_text()
-    assert readme_with_table(readme, sweeps) == readme, "run: python -m experiments.write_docs"
+    assert readme_with_table(readme, sweeps, load_bench()) == readme, "run: python -m experiments.write_docs"
     assert readme.count(README_START) == 1 and readme.count(README_END) == 1
+    assert readme.count(BENCH_START) == 1 and readme.count(BENCH_END) == 1
+
+
+def test_the_benchmark_block_shows_bench_json_as_it_is():
+    b = {"date": "2026-12-21", "machine": "x86_64, 2 cores", "jax": "0.0", "backend": "cpu", "model": "gisnet",
+         "batch": 128, "nbrs_per_scene": 12, "train_samples_per_s": 1234.0, "train_samples_per_s_devices":
+         {"1": 1234.0, "2": 2000.0}, "infer_latency_ms_p50": 0.9, "infer_latency_ms_p99": 1.5,
+         "infer_samples_per_s_b1024": 40000.0, "prepare_seconds": 30.5, "prepare_input_gb": 0.9,
+         "prepare_rows": 8003078, "prepare_peak_rss_mb": 1800, "command": "python -m experiments.bench"}
+    table = bench_table(b)
+    assert "2026-12-21, x86_64, 2 cores" in table and "| 1,234 samples/s |" in table
+    assert "| the same on 2 CPU devices | 2,000 samples/s |" in table and "| 0.9 / 1.5 ms |" in table
+    assert "| preparing the six raw files (0.9 GB, 8,003,078 rows) | 30.5 s, peak 1,800 MB |" in table
+    assert "combined" not in table  # a figure that was not measured is not shown
 
 
 def test_the_table_shows_each_variant_as_its_json_has_it():

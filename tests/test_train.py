@@ -412,16 +412,40 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_bench_writes_its_figures_when_the_reference_cannot_run(tmp_path):
-    out = tmp_path / "bench.json"
-    r = subprocess.run([sys.executable, "-m", "experiments.bench", "--json", str(out), "--steps", "2",
-                        "--prepare-files", "0", "--torch-python", str(tmp_path / "no-such-python")],
-                       capture_output=True, text=True, timeout=900)
+def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "experiments.bench", "--steps", "2", "--prepare-files", "0"],
+                       capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert sum("reference skipped" in line for line in r.stdout.splitlines()) == 1, r.stdout
-    figures = json.loads(out.read_text())
+    skipped = [line for line in r.stdout.splitlines() if "reference skipped" in line]
+    assert len(skipped) == 1 and "no --torch-python given" in skipped[0], r.stdout
+    assert "wrote bench.json" in r.stdout
+    figures = json.loads((tmp_path / "bench.json").read_text())
     assert figures["train_samples_per_s"] > 0 and figures["train_first_step_s"] > 0
     assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures
+
+
+def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
+    import argparse
+
+    from experiments.bench import run_reference
+
+    a = argparse.Namespace(torch_python=str(tmp_path / "no-such-python"), model="gisnet", batch=8, nbrs=2, steps=1)
+    assert run_reference(a) is None
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1 and out[0].startswith("reference skipped: ") and "could not run it" in out[0], out
+
+
+@pytest.mark.slow
+def test_bench_prepares_the_combined_csv_and_the_raw_files_of_the_same_traffic(tmp_path, monkeypatch):
+    """Both preparation figures, on a small input: the same rows and samples either way, and
+    the combined file's other sites left out."""
+    from experiments.bench import bench_prepare
+
+    monkeypatch.setenv("GISNET_CACHE", str(tmp_path))
+    raw, combined = bench_prepare(2, 0.3, "raw"), bench_prepare(2, 0.3, "combined")
+    assert raw["prepare_samples"] == combined["prepare_combined_samples"] > 0
+    assert combined["prepare_combined_rows"] > raw["prepare_rows"]  # it read the other sites' rows too
+    assert (tmp_path / "bench-combined-2x0.3min").is_dir() and (tmp_path / "bench-raw-2x0.3min").is_dir()
 
 
 def test_rmse_by_scene_context_partitions_the_samples(prepared):

@@ -152,8 +152,8 @@ _CUT_OFF = "complete rows; the file looks cut off (an interrupted copy or downlo
 
 
 class _Stream(io.RawIOBase):
-    """The decompressed bytes of a data file, remembering the last byte and counting lines,
-    so that a file that ends in the middle of a row is told from a complete one."""
+    """The decompressed bytes of a data file, remembering the last byte, so that a file that
+    ends in the middle of a row is told from a complete one."""
 
     def __init__(self, path: Path):
         name = path.name.lower()
@@ -164,7 +164,7 @@ class _Stream(io.RawIOBase):
             self.f = z.open([m for m in z.namelist() if not m.endswith("/")][0])
         else:
             self.f = open(path, "rb")
-        self.last, self.lines = b"", 0
+        self.last, self.path = b"", path
 
     def readable(self) -> bool:
         return True
@@ -175,7 +175,18 @@ class _Stream(io.RawIOBase):
         b[:n] = data
         if n:
             self.last = data[-1:]
-            self.lines += data.count(b"\n")
+        return n
+
+    @property
+    def lines(self) -> int:
+        """Line breaks up to where reading stopped (counted again, on the error path only)."""
+        n = 0
+        with _Stream(self.path) as again:
+            try:
+                while chunk := again.f.read(1 << 22):
+                    n += chunk.count(b"\n")
+            except _ARCHIVE_ERRORS:
+                pass
         return n
 
     def drain(self) -> None:
@@ -443,6 +454,8 @@ def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, 
     """Drops exact duplicates, conflicting (vehicle, frame) rows and gaps; returns sorted arrays."""
     cols = ["Vehicle_ID", "Frame_ID", "Local_X", "Local_Y", "Lane_ID"]
     d = ds_rows[cols]
+    if not _repeats_a_key(d):  # no repeated (vehicle, frame): no duplicates or conflicts to look for
+        return _tracks(d, path, report, strict, what)
     dup = d.duplicated(keep="first").to_numpy()
     if dup.any():
         if strict:
@@ -461,6 +474,19 @@ def _clean(ds_rows: pd.DataFrame, path: Path, report: ReadReport, strict: bool, 
                                    expected="one row per vehicle and frame")
         report.rows_dropped["conflicting_row"] += int(conflict.sum())
         d = d[~conflict]
+    return _tracks(d, path, report, strict, what)
+
+
+def _repeats_a_key(d: pd.DataFrame) -> bool:
+    """Whether any (Vehicle_ID, Frame_ID) occurs twice (a sort, not a hash of every column)."""
+    vid, frame = d["Vehicle_ID"].to_numpy(), d["Frame_ID"].to_numpy()
+    o = np.lexsort((frame, vid))
+    vid, frame = vid[o], frame[o]
+    return bool(np.any((vid[1:] == vid[:-1]) & (frame[1:] == frame[:-1])))
+
+
+def _tracks(d: pd.DataFrame, path: Path, report: ReadReport, strict: bool, what: str):
+    """Rows sorted by (vehicle, frame), each vehicle's longest contiguous segment kept."""
     vid = d["Vehicle_ID"].to_numpy().astype(np.int64)
     frame = d["Frame_ID"].to_numpy().astype(np.int64)
     order = np.lexsort((frame, vid))
@@ -505,15 +531,21 @@ def _read_file(path: Path, report: ReadReport, strict: bool, lenient: bool) -> l
         if len(empty):
             raise NGSIMFormatError(path, "missing value", line=int(empty[0]) + line_offset, column="Location",
                                    expected="a location in every row (us-101, i-80, or another site's name)")
-        loc = df["Location"].astype(str).map(_normalise_location)
-        other = ~loc.isin(["us-101", "i-80"]).to_numpy()
+        # normalised once per distinct value (a Python call per row took 37 s on 10.6 M rows)
+        cat = df["Location"].astype("category").cat
+        names = np.array([_normalise_location(c) for c in cat.categories] + ["?"], dtype=object)
+        keep_name = np.isin(names, ["us-101", "i-80"])
+        codes = cat.codes.to_numpy()
+        other = ~keep_name[codes]
         if other.any():
             report.rows_dropped["other_location"] += int(other.sum())
-            df, loc = df[~other], loc[~other]
+            df, codes = df[~other], codes[~other]
         if len(df) == 0:
             raise NGSIMFormatError(path, "no rows of us-101 or i-80", column="Location",
                                    expected="Location values us-101 or i-80")
-        df = df.assign(Location=loc.to_numpy())
+        kept = sorted(set(names[keep_name]))
+        df = df.assign(Location=pd.Categorical.from_codes(
+            np.searchsorted(kept, names[codes].astype(str)) if len(kept) > 1 else np.zeros(len(codes), int), kept))
     _check_values(path, df, line_offset)
     name_id, name_loc, name_label = _period_from_name(path)
     if "Location" not in df:
