@@ -18,7 +18,7 @@ Across machines (a job array): each job runs its part, then one job merges:
 import argparse
 import sys
 
-from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, merge_ablation, run_ablation
+from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, ablation_summary, merge_ablation, run_ablation
 from gisnet_jax.cli import add_config_flags, given_fields, run_cli
 
 
@@ -47,11 +47,14 @@ def main(argv=None):
         del args[args.index("--shard"):args.index("--shard") + 2]
     command = " ".join(["python -m experiments.ablation", *(x for x in args if x != "--merge")])
     if a.merge:
-        merge_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, command)
-    elif run_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, progress=not a.no_progress,
-                      shard=a.shard, command=command) is None:
-        return
-    print(open(f"{a.workdir}/ablation.md").read())
+        res = merge_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, command)
+    else:
+        res = run_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, progress=not a.no_progress,
+                           shard=a.shard, command=command)
+        if res is None:
+            return
+    print(ablation_summary(res))
+    print(f"every table in {a.workdir}/ablation.md, the figures in {a.workdir}/ablation.json")
 
 
 def _shard(s: str) -> tuple[int, int]:

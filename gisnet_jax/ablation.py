@@ -224,3 +224,14 @@ def ablation_markdown(res: dict) -> str:
               "| model | 1 s | 2 s | 3 s | 4 s | 5 s |", "| --- | --- | --- | --- | --- | --- |"]
     lines += [f"| {m} | " + " | ".join(f"{x:.2f}" for x in vals) + " |" for m, vals in PUBLISHED.items()]
     return "\n".join(lines) + "\n"
+
+
+def ablation_summary(res: dict, width: int = 100) -> str:
+    """The terminal's table of a sweep (at most `width` columns): mean ± std RMSE at 1-5 s per
+    variant; ablation.md keeps every table."""
+    lines = [f"{'RMSE (m), ' + str(len(res['seeds'])) + ' seed(s)':<24}" + "".join(f"{h:>14}" for h in
+                                                                                ("1 s", "2 s", "3 s", "4 s", "5 s"))]
+    for name, v in res["variants"].items():
+        lines.append(f"{name:<24.24}" + "".join(f"{m:>8.3f}±{sd:<5.3f}" for m, sd in zip(v["mean_rmse_m"],
+                                                                                       v["std_rmse_m"])))
+    return "\n".join(line[:width] for line in lines)

@@ -307,3 +307,17 @@ def test_library_logs_and_warnings_print_above_the_progress_bar_not_into_it():
     pieces = [p.strip() for line in stream.getvalue().split("\n") for p in line.split("\r")]
     assert "WARNING absl: Waiting for previous save to complete" in pieces, pieces
     assert any(p.startswith("WARNING py.warnings:") and "a library warning" in p for p in pieces), pieces
+
+
+def test_the_terminal_tables_fit_100_columns():
+    from gisnet_jax.ablation import ablation_summary
+    from gisnet_jax.evaluate import rmse_summary
+
+    row = {"model": "gisnet", "variant": "gisnet@paper+model.gcn_norm=mean+train.lr=0.002", "split": "test",
+           "n_test": 1_234_567, "rmse_m": [0.123, 1.234, 2.345, 3.456, 14.567]}
+    text = rmse_summary([row])
+    assert max(map(len, text.splitlines())) <= 100 and "GISNet, published (Table I)" in text and "14.57" in text
+    sweep = {"seeds": [0, 1, 2], "variants": {"gisnet-paper_with_a_very_long_variant_name": {
+        "mean_rmse_m": [0.1, 0.2, 0.3, 0.4, 10.5], "std_rmse_m": [0.01] * 5}}}
+    text = ablation_summary(sweep)
+    assert max(map(len, text.splitlines())) <= 100 and "10.500±0.010" in text

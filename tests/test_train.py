@@ -87,6 +87,44 @@ def test_evaluate_recomputes_from_the_best_checkpoint(run_a, synth_dir, tmp_path
     assert (wd / "results.json").read_text() == before
 
 
+@pytest.mark.slow
+def test_the_predictions_file_holds_the_predictors_output_for_every_test_sample(run_a, tmp_path):
+    import pandas as pd
+
+    from gisnet_jax.data.batching import BatchSpec, make_batch
+    from gisnet_jax.predictions import predict_to_file
+    from gisnet_jax.training import load_data, load_run_config
+
+    wd, res = run_a
+    out = tmp_path / "predictions.csv"
+    r = subprocess.run([sys.executable, "-m", "experiments.predict", "--workdir", str(wd), "--out", str(out),
+                        "--no-progress"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    back = pd.read_csv(out)
+    assert len(back) == 25 * res["n_test"] and set(back["split"]) == {"test"}
+    assert f"wrote {out}: {len(back):,} rows" in r.stdout
+    # the predictor itself on 8 test samples, their batch built by hand
+    prep = load_data(load_run_config(wd), log=lambda *a: None)[0]
+    idx = prep.split_indices("test")[100:108]
+    b = make_batch(prep, idx, BatchSpec(8, int(prep.nbr_counts()[idx].sum()) + 1))
+    n = int(b.nbr_mask.sum())
+    want = load_predictor(wd).predict(b.hist[:8], b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n])
+    frame, _ = predict_to_file(wd, out=tmp_path / "again.csv", batch_size=256, log=lambda *a: None, progress=False)
+    rows = np.asarray(prep.s_row)[idx]
+    for i, row in enumerate(rows):
+        key = (frame["dataset"] == prep.row_ds[row]) & (frame["vehicle_id"] == prep.row_vid[row]) & \
+              (frame["frame"] == prep.row_frame[row])
+        got = frame[key].sort_values("t_s")
+        assert len(got) == 25 and list(got["t_s"])[:2] == [0.2, 0.4]
+        np.testing.assert_allclose(got[["dx_ft", "dy_ft"]].to_numpy(), want[i], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(got["x_ft"].to_numpy(), prep.x[row] + want[i][:, 0], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(got[["true_dx_ft", "true_dy_ft"]].to_numpy()[b.fut_mask[i]], b.fut[i][b.fut_mask[i]],
+                                   atol=1e-4)
+        csv = back[(back["dataset"] == prep.row_ds[row]) & (back["vehicle_id"] == prep.row_vid[row])
+                   & (back["frame"] == prep.row_frame[row])].sort_values("t_s")
+        np.testing.assert_allclose(csv[["dx_ft", "dy_ft"]].to_numpy(), want[i], atol=1e-3)  # 4 decimals
+
+
 def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
     """The default output corrects the CV extrapolation, so even 30 steps of training keep the
     first predicted steps close to CV's on the same test samples. (The paper's summed
@@ -394,7 +432,12 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
     assert p.returncode == 130, (p.returncode, err, out[-1000:])
-    assert "run the same command to resume" in err and f"--workdir {wd}" in err, err
+    assert f"--workdir {wd}" in err, err
+    if "nothing saved" in err:  # before the loop: the new workdir is gone
+        assert "the same command starts again" in err and not wd.exists(), err
+    else:  # in the first step's compile: that step finishes and is saved
+        step = int(re.search(r"interrupted: step (\d+) is saved", err).group(1))
+        assert "the same command resumes from it" in err and (wd / "checkpoints" / "latest" / str(step)).is_dir()
     # 2. after the first checkpoint
     p = _start_cli(args)
     deadline = time.time() + 300
@@ -403,12 +446,13 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
         time.sleep(0.2)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
-    assert p.returncode == 130 and "interrupted" in err, (p.returncode, err)
+    assert p.returncode == 130, (p.returncode, err)
+    step = int(re.search(r"interrupted: step (\d+) is saved", err).group(1))
     assert not (wd / "results.json").exists()
-    # the same command resumes from that checkpoint and finishes
+    # the same command resumes from the step it named and finishes
     r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", *args], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "resuming from step" in r.stdout and (wd / "results.json").exists()
+    assert f"resuming from step {step} " in r.stdout and (wd / "results.json").exists()
 
 
 @pytest.mark.slow
@@ -436,13 +480,16 @@ def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_bench_prepares_the_combined_csv_and_the_raw_files_of_the_same_traffic(tmp_path, monkeypatch):
+def test_bench_prepares_the_combined_csv_and_the_raw_files_of_the_same_traffic(tmp_path, monkeypatch, capsys):
     """Both preparation figures, on a small input: the same rows and samples either way, and
     the combined file's other sites left out."""
     from experiments.bench import bench_prepare
 
     monkeypatch.setenv("GISNET_CACHE", str(tmp_path))
     raw, combined = bench_prepare(2, 0.3, "raw"), bench_prepare(2, 0.3, "combined")
+    said = capsys.readouterr().out
+    assert "generating the combined input of the preparation figure (2 synthetic period(s) of 0.3 min" in said
+    assert f"into {tmp_path / 'bench-combined-2x0.3min'}; it is kept" in said, said
     assert raw["prepare_samples"] == combined["prepare_combined_samples"] > 0
     assert combined["prepare_combined_rows"] > raw["prepare_rows"]  # it read the other sites' rows too
     assert (tmp_path / "bench-combined-2x0.3min").is_dir() and (tmp_path / "bench-raw-2x0.3min").is_dir()

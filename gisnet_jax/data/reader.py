@@ -200,9 +200,21 @@ class _Stream(io.RawIOBase):
 
 
 def _read_table(path: Path, lenient: bool, report: ReadReport | None, **kw) -> pd.DataFrame:
-    """pd.read_csv over `_Stream(path)`: a damaged archive and a last row without its line
-    break are `NGSIMFormatError`s (`lenient`: the rows read up to the damage are kept, and
-    ``report.notes`` says so)."""
+    """pd.read_csv of a data file: a damaged archive and a last row without its line break
+    are `NGSIMFormatError`s (`lenient`: the rows before a cut-off last line are kept, and
+    ``report.notes`` says so). A plain file is read by pandas itself (through a Python stream
+    it took 1.5 times as long); its last byte is checked first."""
+    if not path.name.lower().endswith((".gz", ".zip")):
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            end = f.tell()
+            f.seek(max(end - 1, 0))
+            cut = f.read(1) not in (b"\n", b"\r", b"")
+        if cut and not lenient:
+            raise NGSIMFormatError(path, "the last line ends without a line break", line=_Stream(path).lines + 1,
+                                   expected=_CUT_OFF)
+        df = pd.read_csv(path, **kw)
+        return _drop_cut_off(path, df, report) if cut else df
     try:
         stream = _Stream(path)
     except _ARCHIVE_ERRORS + (OSError,) as e:
@@ -225,11 +237,17 @@ def _read_table(path: Path, lenient: bool, report: ReadReport | None, **kw) -> p
             if not lenient:
                 raise NGSIMFormatError(path, "the last line ends without a line break", line=stream.lines + 1,
                                        expected=_CUT_OFF)
-            df = df.iloc[:-1]
-            if report is not None:
-                report.rows_dropped["cut_off_last_row"] += 1
-                report.notes.append(f"{path.name}: dropped its last line ({stream.lines + 1:,}), which is cut off")
+            df = _drop_cut_off(path, df, report)
     return df
+
+
+def _drop_cut_off(path: Path, df: pd.DataFrame, report: ReadReport | None) -> pd.DataFrame:
+    """--lenient: the rows without the cut-off last one, counted and noted."""
+    if report is not None:
+        line = _Stream(path).lines + 1
+        report.rows_dropped["cut_off_last_row"] += 1
+        report.notes.append(f"{path.name}: dropped its last line ({line:,}), which is cut off")
+    return df.iloc[:-1]
 
 
 def _first_bad_numeric(path: Path, usecols, names, header, sep, line_offset):
