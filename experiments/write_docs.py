@@ -27,8 +27,8 @@ from gisnet_jax.errors import GisnetError
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
 # the scripts of docs/cli.md, in its order; those with config flags show every flag (--help-all)
-SCRIPTS = ("train_ngsim", "ablation", "evaluate", "prepare_ngsim", "make_synthetic", "plot", "compare", "probe",
-           "bench", "write_docs")
+SCRIPTS = ("train_ngsim", "ablation", "evaluate", "predict", "prepare_ngsim", "make_synthetic", "plot", "compare",
+           "probe", "bench", "write_docs")
 # the sweeps of the results table, in its order, with the title of their data
 SWEEPS = {"synthetic": "the embedded synthetic default (5 simulated minutes of US-101-like traffic)",
           "us101": "the real US-101 slice (../shared/ngsim, 370 vehicles)"}

@@ -266,6 +266,7 @@ def test_sigint_at_step_130_saves_it_and_the_same_run_resumes_from_130(synth_dir
     np.testing.assert_array_equal(res["rmse_m"], again["rmse_m"])
 
 
+@pytest.mark.slow
 def test_ctrl_c_before_the_first_checkpoint_removes_the_workdir_it_made(synth_dir, tmp_path):
     from gisnet_jax.cli import interrupted_message
     from gisnet_jax.config import make_config

@@ -32,6 +32,7 @@ def test_maneuvers_need_the_gaussian_head():
         model_config("gisnet", maneuvers=True)
 
 
+@pytest.mark.slow
 def test_the_one_hot_changes_only_its_own_branch(prepared):
     # no batch norm, so that training mode (the labelled branch) and evaluation mode (all
     # branches) normalise alike and can be compared
@@ -223,6 +224,7 @@ def test_the_likeliest_branch_is_trained_where_it_is_not_the_labelled_one(prepar
     np.testing.assert_allclose(same, ref, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_the_likeliest_branch_can_teach_its_means_alone(prepared):
     """With "labelled_and_likeliest_mean" the likeliest branch's term (NLL phase) has the same
     value, but only the decoder's mean outputs learn from it: the output layer's sigma and rho

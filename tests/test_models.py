@@ -278,7 +278,8 @@ def test_cv_is_exact_on_constant_velocity():
     np.testing.assert_allclose(out, track[:, 16:], atol=1e-3)
 
 
-@pytest.mark.parametrize("name", TRAINABLE)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in ("s_lstm", "nls_lstm") else n
+                                  for n in TRAINABLE])  # the lineage's other baselines: the full suite
 def test_overfits_eight_scenes(name, prepared):
     b = small_batch(prepared[0], 8, moving=True)
     # the paper's output form: with the default CV residual these near-constant-velocity

@@ -185,6 +185,7 @@ def test_unknown_recipe_values_are_refused():
         TrainConfig(schedule="step")
 
 
+@pytest.mark.slow
 def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_them(prepared):
     from gisnet_jax.models.gisnet import neighbour_keep
 
@@ -209,6 +210,7 @@ def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_the
     assert 0.55 < float(np.asarray(keep)[real].mean()) < 0.85
 
 
+@pytest.mark.slow
 def test_history_noise_is_drawn_per_vehicle_in_training_only(prepared):
     """`hist_noise_ft`: N(0, sigma^2) on every history point of targets and real neighbours, the
     same noise for a vehicle wherever the batch puts it, none on the future, none in evaluation."""

@@ -233,6 +233,7 @@ def test_a_larger_budget_extends_a_finished_run(synth_dir, tmp_path):
         train_and_evaluate(tiny(synth_dir, max_steps=10), wd, log=lambda *a: None, progress=False)
 
 
+@pytest.mark.slow
 def test_divergence_stops_with_a_clear_message(synth_dir, tmp_path):
     wd = tmp_path / "nan"
     cfg = tiny(synth_dir, lr=1e12, eval_every=1, max_steps=60)
