@@ -229,7 +229,7 @@ def rmse_summary(rows: list[dict], width: int = 100) -> str:
         name = DISPLAY.get(r["model"], r["model"])
         if name in PUBLISHED:
             lines.append(f"{name + ', published (Table I)':<44.44}" + "".join(f"{v:8.2f}" for v in PUBLISHED[name]))
-        label = f"{r.get('variant') or name}, this run ({r['split']}, n = {r['n_test']:,})"
+        label = f"this run ({r['split']}, n = {r['n_test']:,}): {r.get('variant') or name}"
         lines.append(f"{label:<44.44}" + "".join(f"{v:8.2f}" for v in r["rmse_m"]))
     return "\n".join(line[:width] for line in lines)
 

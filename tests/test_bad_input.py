@@ -227,7 +227,8 @@ def test_training_uses_the_cache_that_prepare_ngsim_wrote(synth_dir, tmp_path):
     prepares nothing."""
     r = _script("prepare_ngsim", "--data-dir", synth_dir, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "train_ngsim --data-dir" in r.stdout and json.loads(r.stdout[: r.stdout.rindex("}") + 1])["samples"]
+    summary = r.stdout[r.stdout.index("{\n"): r.stdout.rindex("\n}") + 2]  # after the log lines
+    assert "train_ngsim --data-dir" in r.stdout and json.loads(summary)["samples"]["train"] > 0
     r = _script("train_ngsim", "--data-dir", synth_dir, "--max-steps", "2", "--batch-size", "16", "--eval-every", "2",
                 "--eval-batches", "1", "--no-progress", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -439,10 +439,11 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     else:  # in the first step's compile: that step finishes and is saved
         step = int(re.search(r"interrupted: step (\d+) is saved", err).group(1))
         assert "the same command resumes from it" in err and (wd / "checkpoints" / "latest" / str(step)).is_dir()
-    # 2. after the first checkpoint
+    # 2. after a checkpoint of this second process (the first may have left one of step 1)
+    before = {d.name for d in (wd / "checkpoints" / "latest").glob("*")}
     p = _start_cli(args)
     deadline = time.time() + 300
-    while not any(d.name.isdigit() for d in (wd / "checkpoints" / "latest").glob("*")):
+    while not any(d.name.isdigit() and d.name not in before for d in (wd / "checkpoints" / "latest").glob("*")):
         assert time.time() < deadline and p.poll() is None, p.communicate()
         time.sleep(0.2)
     p.send_signal(signal.SIGINT)
