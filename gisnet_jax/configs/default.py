@@ -11,7 +11,7 @@ starting at zero, Adam on a 4e-3 cosine schedule with a parameter average, and l
 that fall with the horizon. Every field is the dataclass default of `gisnet_jax.config`.
 
 Time on the 2-core CPU machine: 3 min 31 s for gisnet on the synthetic default, with the
-machine to itself (2026-12-21, docs/history.md). Expected result: docs/results.md, the rows
+machine to itself (2026-12-21, docs/recipe.md, entry 27). Expected result: docs/results.md, the rows
 without a preset suffix.
 """
 
