@@ -84,21 +84,24 @@ def _strip_suffix(name: str) -> str:
     return name
 
 
+def _open_binary(path: Path):
+    """The (decompressed) bytes of a data file: plain, ``.gz``, or a ``.zip`` of one file."""
+    name = path.name.lower()
+    if name.endswith(".gz"):
+        return gzip.open(path, "rb")
+    if name.endswith(".zip"):
+        z = zipfile.ZipFile(path)
+        members = [m for m in z.namelist() if not m.endswith("/")]
+        if len(members) != 1:
+            raise NGSIMFormatError(path, f"zip archive holds {len(members)} files", expected="exactly one data file")
+        return z.open(members[0])
+    return open(path, "rb")
+
+
 def _first_line(path: Path) -> str:
     """First line of a possibly compressed text file ('' when empty)."""
-    name = path.name.lower()
     try:
-        if name.endswith(".gz"):
-            f = io.TextIOWrapper(gzip.open(path, "rb"), errors="replace")
-        elif name.endswith(".zip"):
-            z = zipfile.ZipFile(path)
-            members = [m for m in z.namelist() if not m.endswith("/")]
-            if len(members) != 1:
-                raise NGSIMFormatError(path, f"zip archive holds {len(members)} files", expected="exactly one data file")
-            f = io.TextIOWrapper(z.open(members[0]), errors="replace")
-        else:
-            f = open(path, errors="replace")
-        with f:
+        with io.TextIOWrapper(_open_binary(path), errors="replace") as f:
             for line in f:
                 if line.strip():
                     return line
@@ -149,6 +152,11 @@ def find_data_files(path: str | Path, report: ReadReport | None = None) -> list[
 # what a cut-off or damaged archive raises while it is read (gzip.BadGzipFile is an OSError)
 _ARCHIVE_ERRORS = (EOFError, zlib.error, zipfile.BadZipFile, gzip.BadGzipFile)
 _CUT_OFF = "complete rows; the file looks cut off (an interrupted copy or download?): copy it again"
+_LINE_ENDS = (b"\n", b"\r", b"")  # what a complete file's last byte is (b"": an empty file)
+
+
+def _cut_off_error(path: Path, lines: int) -> NGSIMFormatError:
+    return NGSIMFormatError(path, "the last line ends without a line break", line=lines + 1, expected=_CUT_OFF)
 
 
 class _Stream(io.RawIOBase):
@@ -156,14 +164,7 @@ class _Stream(io.RawIOBase):
     ends in the middle of a row is told from a complete one."""
 
     def __init__(self, path: Path):
-        name = path.name.lower()
-        if name.endswith(".gz"):
-            self.f = gzip.open(path, "rb")
-        elif name.endswith(".zip"):
-            z = zipfile.ZipFile(path)
-            self.f = z.open([m for m in z.namelist() if not m.endswith("/")][0])
-        else:
-            self.f = open(path, "rb")
+        self.f = _open_binary(path)
         self.last, self.path = b"", path
 
     def readable(self) -> bool:
@@ -206,13 +207,10 @@ def _read_table(path: Path, lenient: bool, report: ReadReport | None, **kw) -> p
     it took 1.5 times as long); its last byte is checked first."""
     if not path.name.lower().endswith((".gz", ".zip")):
         with open(path, "rb") as f:
-            f.seek(0, 2)
-            end = f.tell()
-            f.seek(max(end - 1, 0))
-            cut = f.read(1) not in (b"\n", b"\r", b"")
+            f.seek(max(f.seek(0, 2) - 1, 0))
+            cut = f.read(1) not in _LINE_ENDS
         if cut and not lenient:
-            raise NGSIMFormatError(path, "the last line ends without a line break", line=_Stream(path).lines + 1,
-                                   expected=_CUT_OFF)
+            raise _cut_off_error(path, _Stream(path).lines)
         df = pd.read_csv(path, **kw)
         return _drop_cut_off(path, df, report) if cut else df
     try:
@@ -226,17 +224,15 @@ def _read_table(path: Path, lenient: bool, report: ReadReport | None, **kw) -> p
             except (ValueError, pd.errors.ParserError):
                 # a cut-off file is named as such, not by the half row or number it ends with
                 stream.drain()
-                if stream.last not in (b"\n", b"\r", b""):
-                    raise NGSIMFormatError(path, "the last line ends without a line break", line=stream.lines + 1,
-                                           expected=_CUT_OFF) from None
+                if stream.last not in _LINE_ENDS:
+                    raise _cut_off_error(path, stream.lines) from None
                 raise
         except _ARCHIVE_ERRORS as e:
             raise NGSIMFormatError(path, f"damaged or cut-off compressed data after line {stream.lines:,} ({e})",
                                    expected=_CUT_OFF.replace("rows", "archives")) from None
-        if stream.last not in (b"\n", b"\r", b""):
+        if stream.last not in _LINE_ENDS:
             if not lenient:
-                raise NGSIMFormatError(path, "the last line ends without a line break", line=stream.lines + 1,
-                                       expected=_CUT_OFF)
+                raise _cut_off_error(path, stream.lines)
             df = _drop_cut_off(path, df, report)
     return df
 
@@ -272,10 +268,8 @@ def _fields_error(path: Path, e: Exception, expected: str):
     return NGSIMFormatError(path, f"cannot be parsed: {str(e).strip().splitlines()[0]}")
 
 
-def _read_raw_text(path: Path, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
-    first = _first_line(path)
-    if not first.strip():
-        raise NGSIMFormatError(path, "empty file", expected="rows of 18 whitespace-separated columns")
+def _read_raw_text(path: Path, first: str, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
+    """The raw 18-column text; `first` is its first non-empty line."""
     n = len(first.split())
     if n != 18:
         raise NGSIMFormatError(path, f"{n} columns", line=1, expected="18 whitespace-separated columns "
@@ -343,10 +337,8 @@ def _lenient(path: Path, report: ReadReport, kw: dict, use, names, line_offset: 
 _CANON = {c.lower(): c for c in RAW_COLUMN_NAMES + ("Location",)}
 
 
-def _read_csv(path: Path, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
-    first = _first_line(path)
-    if not first.strip():
-        raise NGSIMFormatError(path, "empty file", expected="a CSV header line (Vehicle_ID, ...) and data rows")
+def _read_csv(path: Path, first: str, lenient: bool = False, report: ReadReport | None = None) -> pd.DataFrame:
+    """A headered CSV; `first` is its header line."""
     header = [h.strip().strip('"') for h in first.strip().split(",")]
     lower = {h.lower(): h for h in header}
     if "vehicle_id" not in lower:
@@ -539,7 +531,7 @@ def _read_file(path: Path, report: ReadReport, strict: bool, lenient: bool) -> l
         raise NGSIMFormatError(path, "empty file", expected="NGSIM data: raw rows of 18 whitespace-separated columns, "
                                "or a CSV header line (Vehicle_ID, ...) and data rows")
     is_csv = "vehicle_id" in first.lower()
-    df = (_read_csv if is_csv else _read_raw_text)(path, lenient, report)
+    df = (_read_csv if is_csv else _read_raw_text)(path, first, lenient, report)
     line_offset = 2 if is_csv else 1
     report.files.append({"path": str(path), "format": "csv" if is_csv else "raw", "rows": len(df),
                          "line_offset": line_offset})
@@ -562,8 +554,8 @@ def _read_file(path: Path, report: ReadReport, strict: bool, lenient: bool) -> l
             raise NGSIMFormatError(path, "no rows of us-101 or i-80", column="Location",
                                    expected="Location values us-101 or i-80")
         kept = sorted(set(names[keep_name]))
-        df = df.assign(Location=pd.Categorical.from_codes(
-            np.searchsorted(kept, names[codes].astype(str)) if len(kept) > 1 else np.zeros(len(codes), int), kept))
+        remap = np.array([kept.index(n) if n in kept else -1 for n in names])  # per category, not per row
+        df = df.assign(Location=pd.Categorical.from_codes(remap[codes], kept))
     _check_values(path, df, line_offset)
     name_id, name_loc, name_label = _period_from_name(path)
     if "Location" not in df:
