@@ -9,16 +9,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_atomic_text", "write_json", "append_jsonl"]
+__all__ = ["write_atomic", "write_atomic_text", "write_json", "append_jsonl"]
 
 
-def write_atomic_text(path: Path, text: str) -> Path:
-    """Writes `text` to a temporary file beside `path`, then renames it into place."""
+def write_atomic(path: Path, write) -> Path:
+    """Calls `write(tmp)` on a temporary file beside `path`, then renames it into place, so
+    that `path` is either complete or absent (nothing half-written that a later run trusts)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        write(Path(tmp))
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
@@ -28,6 +29,11 @@ def write_atomic_text(path: Path, text: str) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+def write_atomic_text(path: Path, text: str) -> Path:
+    """Writes `text` to a temporary file beside `path`, then renames it into place."""
+    return write_atomic(path, lambda tmp: tmp.write_text(text))
 
 
 def write_json(path: Path, obj) -> None:

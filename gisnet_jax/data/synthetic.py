@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gisnet_jax.io import write_atomic_text
+from gisnet_jax.io import write_atomic, write_atomic_text
 
 __all__ = ["SimConfig", "simulate", "write_raw", "write_combined", "make_synthetic", "PERIOD_FILES", "COMBINED_FILE"]
 
@@ -362,14 +362,8 @@ def write_combined(periods: list[pd.DataFrame], path: str | os.PathLike, other_s
     for c in COMBINED_COLUMNS:
         if c not in df:
             df[c] = np.nan  # the freeways' zone, intersection and movement fields are empty
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # renamed into place when complete
-    try:
-        df[COMBINED_COLUMNS].to_csv(tmp, index=False, float_format="%.3f", lineterminator="\n", chunksize=500_000)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return write_atomic(Path(path), lambda tmp: df[COMBINED_COLUMNS].to_csv(
+        tmp, index=False, float_format="%.3f", lineterminator="\n", chunksize=500_000))
 
 
 def make_synthetic(out_dir: str | os.PathLike, minutes: float = 15.0, seed: int = 0, files: int = 1,
