@@ -11,15 +11,15 @@ The predictions come from the run's `Predictor`, with its input checks, in batch
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from gisnet_jax.data.batching import BatchSpec, iterate_batches, nbr_budget
+from gisnet_jax.data.batching import iterate_batches
 from gisnet_jax.data.protocol import SPLITS
 from gisnet_jax.errors import GisnetError
+from gisnet_jax.io import write_atomic
 
 __all__ = ["predict_to_file", "prediction_frame"]
 
@@ -30,7 +30,9 @@ def prediction_frame(predictor, prep, indices: np.ndarray, batch_size: int = 102
                      progress: bool = False) -> pd.DataFrame:
     """The rows of `predict_to_file` for the samples `indices` of `prep` (in their order)."""
     gaussian = predictor.model_config.head == "gaussian"
-    spec = BatchSpec(batch_size, nbr_budget(prep.nbr_counts(), batch_size))
+    from gisnet_jax.training import batch_spec
+
+    spec = batch_spec(prep, batch_size)
     parts = []
     for batch in iterate_batches(prep, indices, spec, shuffle=False, progress=progress, desc="predict"):
         k, n = int(batch.sample_mask.sum()), int(batch.nbr_mask.sum())
@@ -73,31 +75,16 @@ def predict_to_file(workdir: str | Path, data_dir: str | None = None, split: str
     <workdir>/predictions-<data>-<split>.csv), written to a temporary name and renamed when
     complete. Returns the frame and the path."""
     from gisnet_jax.inference import load_predictor
-    from gisnet_jax.training import load_data, load_run_config
+    from gisnet_jax.training.workdir import load_run_config, output_path, split_of_run
 
     workdir = Path(workdir)
-    if split not in (*SPLITS, "all"):
-        raise GisnetError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}, all")
     predictor = load_predictor(workdir)
-    config = load_run_config(workdir)
-    data_config = config.replace(data_dir=data_dir) if data_dir else config
-    prep, _, data_desc = load_data(data_config, log=log, min_split=0)
-    idx = prep.split_indices(split)
-    if len(idx) == 0:
-        raise GisnetError(f"the {split} split of {data_desc} holds no samples")
-    if out is None:
-        tag = Path(data_dir).expanduser().name if data_dir else "own"
-        out = workdir / f"predictions-{tag}-{split}.csv"
-    out = Path(out)
+    _, prep, data_desc, idx = split_of_run(load_run_config(workdir), data_dir, split, log)
+    out = Path(out) if out is not None else output_path(workdir, "predictions", data_dir, split, ".csv")
     if out.suffix.lower() != ".csv":
         raise GisnetError(f"--out {out}: expected a .csv file")
     log(f"predicting {len(idx):,} samples of the {split} split of {data_desc}")
     frame = prediction_frame(predictor, prep, idx, batch_size, progress)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
-        frame.to_csv(tmp, index=False, float_format="%.4f")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_atomic(out, lambda tmp: frame.to_csv(tmp, index=False, float_format="%.4f"))
     return frame, out

@@ -224,6 +224,26 @@ def variant_name(config: Config) -> str:
     return config.model.name + preset + "".join(f"+{k}={v}" for k, v in sorted(config.changes().items()))
 
 
+def split_of_run(config: Config, data_dir: str | None, split: str, log=print):
+    """(data config, prepared data, their description, the split's sample indices) of a run's
+    own data or of `data_dir`, for scoring or predicting one split (train, val, test or all);
+    only that split must hold samples."""
+    if split not in ("train", "val", "test", "all"):
+        raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
+    data_config = config.replace(data_dir=data_dir) if data_dir else config
+    prep, _, data_desc = load_data(data_config, log=log, min_split=0)  # the split used is checked below
+    idx = prep.split_indices(split)
+    if len(idx) == 0:
+        raise GisnetError(f"the {split} split of {data_desc} holds no samples")
+    return data_config, prep, data_desc, idx
+
+
+def output_path(workdir: Path, kind: str, data_dir: str | None, split: str, suffix: str) -> Path:
+    """<workdir>/<kind>-<data>-<split><suffix>; <data> is data_dir's name, or "own"."""
+    tag = Path(data_dir).expanduser().name if data_dir else "own"
+    return Path(workdir) / f"{kind}-{tag}-{split}{suffix}"
+
+
 def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: str = "test",
                      out: str | Path | None = None, log=print, progress: bool = True) -> tuple[dict, Path]:
     """Scores the best checkpoint of `workdir` on a split of its own data or of `data_dir`.
@@ -232,22 +252,13 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     workdir); never touches the training run's results.json.
     """
     workdir = Path(workdir)
-    if split not in ("train", "val", "test", "all"):
-        raise GisnetError(f"unknown split {split!r}; valid: train, val, test, all")
     config, model, variables, checkpoint = load_run(workdir)
-    data_config = config.replace(data_dir=data_dir) if data_dir else config
-    prep, _, data_desc = load_data(data_config, log=log, min_split=0)  # the split scored is checked below
+    data_config, prep, data_desc, idx = split_of_run(config, data_dir, split, log)
     spec = batch_spec(prep, config.train.eval_batch_size)
-    idx = prep.split_indices(split)
-    if len(idx) == 0:
-        raise GisnetError(f"the {split} split of {data_desc} holds no samples")
     res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
     result = result_record(config, data_config, split, res, data_desc)
     result.update(workdir=str(workdir), checkpoint=checkpoint)
-    if out is None:
-        tag = Path(data_dir).expanduser().name if data_dir else "own"
-        out = workdir / f"eval-{tag}-{split}.json"
-    out = Path(out)
+    out = Path(out) if out is not None else output_path(workdir, "eval", data_dir, split, ".json")
     if out.resolve() == (workdir / "results.json").resolve():
         raise GisnetError(f"{out}: refusing to overwrite the training run's results.json; choose another --out")
     write_json(out, result)
