@@ -21,7 +21,7 @@ import orbax.checkpoint as ocp
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.training.step import TrainState
 
-__all__ = ["CheckpointStore", "has_checkpoint", "find_workdir", "open_checkpoint"]
+__all__ = ["CheckpointStore", "latest_saved_step", "has_checkpoint", "find_workdir", "open_checkpoint"]
 
 _ITEMS = ("state", "meta")
 
@@ -104,12 +104,16 @@ class CheckpointStore:
         self.best.close()
 
 
+def latest_saved_step(workdir: str | Path) -> int | None:
+    """The step of the workdir's latest complete checkpoint (None: none). A step folder gets
+    its number only once orbax has finished writing it (until then its name is temporary)."""
+    steps = [int(d.name) for d in (Path(workdir) / "checkpoints" / "latest").glob("*") if d.name.isdigit()]
+    return max(steps, default=None)
+
+
 def has_checkpoint(workdir: str | Path) -> bool:
     """Whether the workdir holds a latest checkpoint that its run would resume from."""
-    if not (Path(workdir) / "checkpoints" / "latest").is_dir():
-        return False
-    with CheckpointStore(workdir) as store:
-        return store.latest.latest_step() is not None
+    return latest_saved_step(workdir) is not None
 
 
 def find_workdir(path: Path) -> Path:

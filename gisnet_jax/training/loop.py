@@ -34,7 +34,7 @@ from gisnet_jax.interrupts import Interrupted, raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
 from gisnet_jax.config import Config
 from gisnet_jax.models.factory import create_model
-from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint
+from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint, latest_saved_step
 from gisnet_jax.training.data import batch_spec, load_data
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
                                           plan_global_batches, replicate, sub_spec)
@@ -43,7 +43,7 @@ from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recomp
 from gisnet_jax.training.workdir import (check_workdir_config, initial_variables, record_extension, result_record,
                                          truncate_metrics, write_run_config)
 
-__all__ = ["Run", "train_and_evaluate", "train_loop", "latest_saved_step"]
+__all__ = ["Run", "train_and_evaluate", "train_loop"]
 
 LOG_EVERY = 25  # steps between loss summaries in metrics.jsonl
 
@@ -83,20 +83,12 @@ def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress:
     existed = workdir.exists()
     try:
         return _train_and_evaluate(config, workdir, log, progress, on_step, devices)
-    except Interrupted:
-        raise
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # the loop's Interrupted (after its save) or one from anywhere else
         step = latest_saved_step(workdir)
         removed = step is None and not existed and workdir.exists() and jax.process_count() == 1
         if removed:
             shutil.rmtree(workdir, ignore_errors=True)
         raise Interrupted(step, workdir, removed) from None
-
-
-def latest_saved_step(workdir: Path) -> int | None:
-    """The step of the workdir's latest complete checkpoint (None: none)."""
-    steps = [int(d.name) for d in (Path(workdir) / "checkpoints" / "latest").glob("*") if d.name.isdigit()]
-    return max(steps, default=None)
 
 
 def _train_and_evaluate(config: Config, workdir: Path, log, progress: bool, on_step, devices) -> dict:
@@ -303,7 +295,7 @@ def _save_and_stop(run: Run, step: int, state, meta: dict, saved: int | None):
         run.store.save(step, state, meta)
         saved = step
     interrupts.clear()
-    raise Interrupted(saved, run.metrics_path.parent)
+    raise Interrupted(saved, run.metrics_path.parent)  # train_and_evaluate tells what the workdir holds
 
 
 def _val_record(val: dict) -> dict:
