@@ -11,15 +11,14 @@ command again resumes an interrupted run or reuses a finished one; with a larger
 """
 
 import argparse
-import json
 import os
 import sys
-from pathlib import Path
 
 from gisnet_jax.cli import add_config_flags, config_from_args, run_cli
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.evaluate import rmse_summary
 from gisnet_jax.training import train_and_evaluate
+from gisnet_jax.training.sharding import configure_local_devices, parse_devices, start_distributed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,7 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of a progress bar")
     add_config_flags(p)
     s = p.add_argument_group("devices and processes (README, Scaling out)")
-    s.add_argument("--devices", type=int, default=1, help="CPU devices in this process (default 1)")
+    s.add_argument("--devices", type=parse_devices, default="auto",
+                   help="devices that share each training batch: auto (default) makes one CPU device per usable "
+                        "core (one per process in a run of several) and trains on as many as --batch-shards "
+                        "allows; 1 trains on one. A run's numbers do not depend on it (README, Scaling out)")
     s.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, for a run of several processes")
     s.add_argument("--num-processes", type=int, help="processes of the run (with --coordinator)")
     s.add_argument("--process-id", type=int, help="this process's number, 0 .. num-processes - 1")
@@ -39,23 +41,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None):
     a = build_parser().parse_args(argv)
-    from gisnet_jax.training.sharding import configure_local_devices, start_distributed
-
-    configure_local_devices(a.devices)  # before anything starts a JAX backend
+    configure_local_devices(a.devices, a.coordinator)  # before anything starts a JAX backend
     distributed = start_distributed(a.coordinator, a.num_processes, a.process_id)
     import jax
 
     primary = jax.process_index() == 0
-    shards = {} if "train.batch_shards" in vars(a) else {  # one sub-batch per device, or as the workdir's run was made
-        "train.batch_shards": _saved_batch_shards(a.workdir) or jax.device_count()}
-    config = config_from_args(a, **shards)
+    config = config_from_args(a)
     workdir = a.workdir or f"runs/{config.run_name()}"
     if distributed and a.workdir is None:
         raise GisnetError("a run of several processes needs --workdir (the same shared folder for every process)")
     log = print if primary else (lambda *args: None)
     try:
         res = train_and_evaluate(config, workdir, log=log, progress=not a.no_progress and primary,
-                                 devices=jax.device_count())
+                                 devices=a.devices)
     except (GisnetError, KeyboardInterrupt):
         raise
     except Exception as e:  # a collective failed: another process died or was cut off
@@ -69,13 +67,6 @@ def main(argv=None):
     if primary:
         print(rmse_summary([res]))
         print(f"results in {workdir}/results.json, every table in {workdir}/rmse_table.md ({res['seconds']:.0f} s)")
-
-
-def _saved_batch_shards(workdir):
-    path = Path(workdir) / "config.json" if workdir else None
-    if path is None or not path.exists():
-        return None
-    return json.loads(path.read_text()).get("config", {}).get("train", {}).get("batch_shards")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ __all__ = ["SCHEMA_VERSION", "ModelConfig", "DataConfig", "TrainConfig", "Config
 
 # Raise by one whenever a field is added, removed or renamed, or a default changes what a
 # configuration computes: a workdir written under another version is then refused, not guessed at.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: no bias before batch norm, two sub-batches per batch
 
 
 class ConfigError(GisnetError):
@@ -239,8 +239,10 @@ class TrainConfig:
     bn_batches: int = opt(8, "training batches (of eval_batch_size) for the batch-norm statistics at each "
                              "evaluation", check=_NON_NEGATIVE)
     keep_checkpoints: int = opt(3, "latest checkpoints kept (the best is kept besides)", check=_POSITIVE)
-    batch_shards: int = opt(1, "sub-batches per batch, each with its own neighbour budget: one per device "
-                               "(train_ngsim's default: --devices)", check=_POSITIVE, flag="--batch-shards")
+    batch_shards: int = opt(2, "sub-batches per batch, each with its own neighbour budget; a run's numbers "
+                               "depend on it, not on the device count: D devices hold batch_shards / D of them "
+                               "each, or a 1 / (D / batch_shards) slice of one", check=_POSITIVE,
+                            flag="--batch-shards")
     mse_steps: int | None = opt(None, "with --head gaussian: MSE steps before the NLL (none: half of training)",
                                 check=(lambda v: v is None or v >= 0, "0 or more"))
     step_weight_power: float = opt(2.0, "weigh future step k's loss by (k + 1)^-P, scaled to mean 1 (not in the "

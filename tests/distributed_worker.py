@@ -2,7 +2,7 @@
 
     python tests/distributed_worker.py PORT PROCESS_ID DATA_DIR OUT_DIR
 
-Runs `STEPS` sharded SGD steps of gisnet (one device per process) on the global batches of
+Runs `STEPS` sharded steps of the default recipe (gisnet, Adam on its schedule) (one device per process) on the global batches of
 `global_batches`, and process 0 writes the final parameters and the per-step metrics.
 """
 
@@ -10,20 +10,17 @@ import sys
 
 import jax
 import numpy as np
-import optax
-
 from gisnet_jax.data.batching import epoch_order, make_batch
 from gisnet_jax.data.cache import prepare
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.training import init_state
+from gisnet_jax.config import TrainConfig
+from gisnet_jax.training import init_state, make_optimizer
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, local_copy, make_mesh, plan_global_batches, replicate,
                                           sub_spec)
 from gisnet_jax.training.step import make_train_step
 
-STEPS, BATCH, CLIP, LR = 20, 32, 0.5, 0.05
-# x_info's fuse rows drawn, so that the graph branch enters from the first step (see
-# test_sharding.test_sharded_step_equals_the_single_device_step)
-MODEL = {"nbr_fuse_init": "lecun"}
+STEPS, BATCH, CLIP = 20, 32, 0.5
+MODEL: dict = {}  # the default recipe's model
 
 
 def global_batches(prep):
@@ -33,7 +30,7 @@ def global_batches(prep):
 
 
 def optimizer():
-    return optax.chain(optax.clip_by_global_norm(CLIP), optax.sgd(LR))
+    return make_optimizer(TrainConfig(batch_size=BATCH, clip_norm=CLIP), STEPS)
 
 
 def main(port, pid, data_dir, out):

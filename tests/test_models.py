@@ -248,8 +248,10 @@ def test_second_batch_of_same_shapes_does_not_retrace(prepared):
 
 # Exact parameter counts of every named model at the default sizes (the neighbour models' own
 # encoder for the neighbours' histories: 24,992 of them; the paper's shared one has none).
-PARAM_COUNTS = {"cv": 0, "v_lstm": 163_394, "s_lstm": 398_386, "cs_lstm": 238_642, "nls_lstm": 218_802,
-                "gisnet": 255_026,
+# x_traj (32) and the fuse layer (128) have no bias: batch norm follows them
+_NO_BIAS = 32 + 128
+PARAM_COUNTS = {"cv": 0, "v_lstm": 163_394 - _NO_BIAS, "s_lstm": 398_386 - _NO_BIAS, "cs_lstm": 238_642 - _NO_BIAS,
+                "nls_lstm": 218_802 - _NO_BIAS, "gisnet": 255_026 - _NO_BIAS,
                 # the U-Net's 16 and 32 channels on 64 + 3 inputs, a decoder of 64; mats-gan's decoder
                 # also takes 16 noise inputs (16 * 4 * 64 weights); its discriminator is state, not params
                 "mats": 108_178, "mats-gan": 108_178 + 16 * 4 * 64,
@@ -276,7 +278,7 @@ def test_ablation_switches_change_the_model(prepared):
     assert count(enc_input="position_velocity") == base
     assert count(gcn_layers=3) == base + 64 * 64
     assert count(gcn_width=32) != base
-    assert count(use_traj=False) == base - (64 * 32 + 32) - 32 * 128  # x_traj and its rows of the fuse layer
+    assert count(use_traj=False) == base - 64 * 32 - 32 * 128  # x_traj (no bias) and its rows of the fuse layer
     assert count(graph="full") == base and count(decoder="autoregressive") == base + 2 * 4 * 128 - 0
     out = create_model(model_config("gisnet", graph="full")).apply(_vars(create_model(model_config(
         "gisnet", graph="full")), b), b)

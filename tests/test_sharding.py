@@ -6,55 +6,49 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import pytest
 
 from gisnet_jax.config import TrainConfig, make_config
 from gisnet_jax.data.batching import epoch_order, make_batch
 from gisnet_jax.models import create_model, model_config
-from gisnet_jax.training import init_state, make_train_step
+from gisnet_jax.training import init_state, make_optimizer, make_train_step
 from gisnet_jax.training.sharding import (AXIS, GlobalBatches, concat_batches, make_mesh, plan_global_batches,
                                           replicate, sub_spec)
 
 needs_two = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 CPU devices (tests/conftest.py makes them)")
 
 
-def _close(a, b, rtol=1e-5):
-    """Leaves of two trees equal to `rtol` relative to each leaf's scale (at least 1e-3). The
-    fuse layer's bias is zero in exact arithmetic under batch norm and holds only float noise
-    (a few 1e-9 after 20 steps), which no two reduction orders share: there both trees must
-    hold noise alone."""
+def _close(a, b, rtol):
+    """Leaves of two trees equal to `rtol` relative to each leaf's scale (at least 1e-3)."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b)):
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-        if jax.tree_util.keystr(path).endswith("['fuse']['bias']"):
-            assert max(np.max(np.abs(x)), np.max(np.abs(y))) < 1e-6, jax.tree_util.keystr(path)
-            continue
         scale = max(np.max(np.abs(y)), 1e-3)
         assert np.max(np.abs(x - y)) <= rtol * scale, (jax.tree_util.keystr(path), np.max(np.abs(x - y)) / scale)
 
 
 @needs_two
-@pytest.mark.parametrize("shards, nll_beta", [(2, None), (1, None), (2, 1.0)])
-def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
-    """20 steps on 2 devices (2 sub-batches: one each; 1 sub-batch: half of it each) against
-    one device on the same global batches; clipping is active and SGD is scale-sensitive, so
-    a wrongly scaled gradient would show, and dropout is on (each scene slot draws the same
-    mask either way). With `nll_beta`: a Gaussian head trained by beta-NLL, whose weights are
-    normalised over the global batch."""
+@pytest.mark.parametrize("shards, variant", [(2, "default"), (1, "default"), (2, "beta-nll")])
+def test_sharded_step_equals_the_single_device_step(prepared, shards, variant):
+    """20 steps of the default recipe (Adam on its schedule, the parameter average) on 2
+    devices (2 sub-batches: one each; 1 sub-batch: half of it each) against one device on the
+    same global batches; clipping is active, so a wrongly scaled gradient would show, and
+    dropout is on (each scene slot draws the same mask either way). "beta-nll": a Gaussian
+    head trained by beta-NLL, whose weights are normalised over the global batch, with
+    x_info's fuse rows drawn rather than zero, so that the graph branch enters the loss from
+    the first step and a sharding defect in its segment sums would show at once.
+
+    The two agree to float rounding, not to the bit (XLA fuses the two programs' reductions
+    differently): the losses to 2e-5 over the 20 steps, where 1e-4 is asked. Adam would
+    amplify that rounding into whole steps in a parameter whose gradient is zero in exact
+    arithmetic; none is left (gisnet_jax/models/gisnet.py, before_batch_norm)."""
     prep = prepared[0]
     cfg = TrainConfig(batch_size=32, clip_norm=0.5, batch_shards=shards)
     sub = sub_spec(prep, cfg.batch_size, shards)
     plan = plan_global_batches(prep.nbr_counts(), epoch_order(prep.split_indices("train"), 0, 0, True), sub, shards)[:20]
-    # x_info's fuse rows drawn (lecun), not zero: the graph branch then enters the loss from the
-    # first step, so a sharding defect in its segment sums would show at once. From zero rows it
-    # enters as they grow, and with the mean propagation the float noise that no two reduction
-    # orders share grows with them, to 2e-5 of the loss by step 14 (2e-6 with drawn rows)
-    mcfg = model_config("gisnet", nbr_fuse_init="lecun", **({} if nll_beta is None else {"head": "gaussian"}))
-    loss_kw = {} if nll_beta is None else {"nll_from": 0, "nll_beta": nll_beta}
-    # SGD: Adam turns the float-level noise in gradients that are zero in exact arithmetic
-    # (the fuse layer's bias under batch norm) into full-size steps, so two equal runs drift
-    # apart at 1e-3 within 20 steps whatever the device count
-    model, tx = create_model(mcfg), optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.sgd(0.05))
+    gaussian = variant == "beta-nll"
+    mcfg = model_config("gisnet", **(dict(head="gaussian", nbr_fuse_init="lecun") if gaussian else {}))
+    loss_kw = {"nll_from": 0, "nll_beta": 1.0} if gaussian else {}
+    model, tx = create_model(mcfg), make_optimizer(cfg, len(plan))
     mesh = make_mesh()
     to_devices = GlobalBatches(prep, sub, mesh)
     one = lambda subs: concat_batches([make_batch(prep, s, sub) for s in subs])
@@ -67,19 +61,19 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards, nll_beta):
         s1, m1 = step1(s1, one(subs))
         s2, m2 = step2(s2, to_devices(subs))
         clipped += float(m1["grad_norm"]) > cfg.clip_norm
-        for k in ("loss", "grad_norm") + (() if nll_beta is None else ("nll",)):
-            np.testing.assert_allclose(float(m2[k]), float(m1[k]), rtol=1e-5, err_msg=k)
+        for k in ("loss", "grad_norm") + (("nll",) if gaussian else ()):
+            np.testing.assert_allclose(float(m2[k]), float(m1[k]), rtol=1e-4, err_msg=k)
     assert clipped >= 10  # the check above would see a gradient off by a factor
-    _close(s2.params, s1.params)
-    _close(s2.ema_params, s1.ema_params)
-    _close(s2.batch_stats, s1.batch_stats)
-    _close(s2.opt_state, s1.opt_state)
+    for a, b in ((s2.params, s1.params), (s2.ema_params, s1.ema_params), (s2.batch_stats, s1.batch_stats),
+                 (s2.opt_state, s1.opt_state)):
+        _close(a, b, rtol=1e-4)
 
 
 @pytest.mark.slow
 def test_two_processes_equal_one_device(synth_dir, tmp_path):
     """Two processes on 127.0.0.1 (gloo, one CPU device each) against one device on the same
-    global batches: per-step loss and gradient norm, and the parameters after 20 SGD steps."""
+    global batches: per-step loss and gradient norm, and the parameters after 20 steps of the
+    default recipe, to the tolerance of test_sharded_step_equals_the_single_device_step."""
     import socket
     import subprocess
     import sys
@@ -115,32 +109,23 @@ def test_two_processes_equal_one_device(synth_dir, tmp_path):
         state, m = step(state, one(subs))
         losses.append([float(m["loss"]), float(m["grad_norm"])])
     got = np.load(tmp_path / "params.npz")
-    np.testing.assert_allclose(got["losses"], np.array(losses), rtol=1e-5)
+    np.testing.assert_allclose(got["losses"], np.array(losses), rtol=1e-4)
     assert sum(g > w.CLIP for _, g in losses) >= 10
     flat = {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(state.params)}
-    _close([got[k] for k in flat], list(flat.values()))
+    _close([got[k] for k in flat], list(flat.values()), rtol=1e-4)
 
 
 @needs_two
 @pytest.mark.parametrize("first, then", [(2, 1), (1, 2)])
 @pytest.mark.slow
 def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then):
-    """Interrupted after its step-10 checkpoint on `first` devices and resumed on `then`: the
-    continuation gives the uninterrupted run's losses. Adam makes any run chaotic at float level (two equal runs on different device
-    counts part by 1e-3 within about 20 steps; with the step-weighted loss, by 1.4e-4 five
-    steps after the resume), so the losses are compared over the first three steps after the
-    resume, to 1e-4 (they agree to about 1e-6), and the whole curve to 1%. Those rates hold at a
-    peak learning rate of 1e-3, which the run is given; the default 4e-3 amplifies the drift
-    faster (3e-4 two steps after the resume). The default model's averaged grid and relative
-    velocity amplify it too (5e-4 three steps after the resume, 1.5e-2 at step 20: Adam turns
-    float-level differences of tiny gradients into whole steps), so the run trains an earlier
-    default's model (the target's velocity alone, summed windows, one shared encoder), whose
-    drift stays within those bounds; resuming does not depend on the model."""
+    """Interrupted after its step-13 Ctrl-C (its latest checkpoint is step 10) on `first`
+    devices and resumed on `then`: the continuation gives the uninterrupted run's losses, to
+    the float rounding in which one and two devices differ (test_sharded_step_equals_the_single_device_step)."""
     from gisnet_jax.training import train_and_evaluate
 
     cfg = make_config(data_dir=str(synth_dir), batch_size=16, batch_shards=2, max_steps=20, eval_every=10,
-                      eval_batches=1, eval_batch_size=256, patience=100, lr=1e-3,
-                      enc_input="position_target_velocity", social_norm="sum", nbr_encoder="shared")
+                      eval_batches=1, eval_batch_size=256, patience=100)
     quiet = dict(log=lambda *a: None, progress=False)
 
     def record(into):
@@ -163,8 +148,7 @@ def test_a_run_resumes_on_another_device_count(synth_dir, tmp_path, first, then)
     res = train_and_evaluate(cfg, tmp_path / "b", devices=then, on_step=record(resumed), log=logs.append,
                              progress=False)
     assert any("resuming from step 10" in str(m) for m in logs) and sorted(resumed) == list(range(11, 21))
-    np.testing.assert_allclose([resumed[s] for s in range(11, 14)], [straight[s] for s in range(11, 14)], rtol=1e-4)
-    np.testing.assert_allclose([resumed[s] for s in range(11, 21)], [straight[s] for s in range(11, 21)], rtol=1e-2)
+    np.testing.assert_allclose([resumed[s] for s in range(11, 21)], [straight[s] for s in range(11, 21)], rtol=1e-4)
     assert res["train_steps"] == 20
 
 
@@ -225,3 +209,17 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
     assert "resuming from step" in outs[0][0]
     assert json.loads((wd / "results.json").read_text())["train_steps"] == 60
+
+
+@needs_two
+@pytest.mark.slow
+def test_one_and_two_devices_give_the_same_test_rmse(synth_dir, tmp_path):
+    """40 steps of the default recipe (its batch too) on one device and on two: the test RMSE
+    at every horizon within 1e-3 relative, as README states for any run of 40 steps."""
+    from gisnet_jax.training import train_and_evaluate
+
+    cfg = make_config(data_dir=str(synth_dir), max_steps=40, eval_every=20, eval_batches=1)
+    quiet = dict(log=lambda *a: None, progress=False)
+    one, two = (train_and_evaluate(cfg, tmp_path / f"d{n}", devices=n, **quiet) for n in (1, 2))
+    assert one["train_steps"] == two["train_steps"] == 40
+    np.testing.assert_allclose(two["rmse_m"], one["rmse_m"], rtol=1e-3)

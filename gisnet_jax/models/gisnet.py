@@ -75,7 +75,8 @@ class TrajectoryModel(nn.Module):
         batch, flip = augment(self, batch, train)
         scale = jnp.asarray(cfg.pos_scale_ft, batch.hist.dtype)
         target_enc, nbr_enc, gcn_target_enc = encode(cfg, batch, scale)
-        feats = [leaky_relu(nn.Dense(cfg.dyn_dim, name="x_traj")(target_enc))] if cfg.use_traj else []
+        feats = [leaky_relu(nn.Dense(cfg.dyn_dim, use_bias=not before_batch_norm(cfg), name="x_traj")(target_enc))
+                 ] if cfg.use_traj else []
         feats += social(cfg, batch, target_enc, nbr_enc)
         if cfg.use_info:
             gcn = GCN(cfg.gcn_layers, cfg.gcn_width, cfg.graph, cfg.gcn_cell_embed, cfg.gcn_norm, cfg.gcn_readout,
@@ -145,6 +146,15 @@ def social(cfg: ModelConfig, batch, target_enc: Array, nbr_enc: Array | None) ->
     return [ConvSocial(norm=cfg.social_norm, name="social")(grid, occupied)]
 
 
+def before_batch_norm(cfg: ModelConfig) -> bool:
+    """Whether the fuse layer and x_traj go without a bias: batch norm after them re-centres
+    the fuse bias away, and x_traj's on every unit whose pre-activation keeps one sign over
+    the batch (LeakyReLU is linear there). Their gradients are zero in exact arithmetic; Adam
+    turned the float noise in them into full-size steps, and two equal runs on one and on two
+    devices parted by 1% of the loss within 40 steps (docs/history.md)."""
+    return cfg.fuse_norm == "batch"
+
+
 def fuse(cfg: ModelConfig, feats: list, batch, train: bool, axis_name: str | None) -> Array:
     """[x_traj, x_social, x_info] -> (branch norms) -> Dense -> batch norm -> LeakyReLU -> dropout."""
     if cfg.branch_norm:
@@ -162,7 +172,7 @@ def fuse(cfg: ModelConfig, feats: list, batch, train: bool, axis_name: str | Non
         # a linear projection of the fused encoding, normalised, then the activation:
         # normalising raw branch outputs (many near-constant LeakyReLU units) made the
         # running statistics of eval mode drift far from the batch statistics of training
-        x = nn.Dense(cfg.fuse_dim, kernel_init=init, name="fuse")(x)
+        x = nn.Dense(cfg.fuse_dim, kernel_init=init, use_bias=not before_batch_norm(cfg), name="fuse")(x)
     if cfg.fuse_norm == "batch":
         x = MaskedBatchNorm(not train, momentum=0.9, epsilon=1e-3, axis_name=axis_name, name="bn")(
             x, batch.sample_mask)

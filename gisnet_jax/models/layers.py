@@ -43,9 +43,14 @@ class MaskedBatchNorm(nn.Module):
             mean, var = ra_mean.value, ra_var.value
         else:
             m = jnp.broadcast_to(mask.reshape(-1, 1), x.shape[:1] + (1,)).astype(x.dtype)
-            n = jnp.maximum(_psum(jnp.sum(m), self.axis_name), 1.0)
-            mean = _psum(jnp.sum(x * m, 0), self.axis_name) / n
-            mean2 = _psum(jnp.sum(x * x * m, 0), self.axis_name) / n
+            # the sums as products and one reciprocal: a reduction's order, and whether XLA
+            # rewrites a division as a product, depend on how it fuses them, which differs
+            # between a batch on one device and its parts on several; in these forms a batch's
+            # statistics came out bit-identical with its parts vmapped on one device or sharded
+            # on two
+            inv_n = 1.0 / jnp.maximum(_psum(jnp.sum(m), self.axis_name), 1.0)
+            mean = _psum(jnp.einsum("bo,bf->f", m, x), self.axis_name) * inv_n
+            mean2 = _psum(jnp.einsum("bo,bf->f", m, x * x), self.axis_name) * inv_n
             var = jnp.maximum(0.0, mean2 - mean * mean)
             if not self.is_initializing():
                 ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean

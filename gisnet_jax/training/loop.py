@@ -37,8 +37,8 @@ from gisnet_jax.models.factory import create_model
 from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint, latest_saved_step
 from gisnet_jax.training.imitation import bc_steps, optimizer_updates
 from gisnet_jax.training.data import batch_spec, load_data
-from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, local_copy, make_mesh,
-                                          plan_global_batches, replicate, sub_spec)
+from gisnet_jax.training.sharding import (AXIS, GlobalBatches, device_parts, device_spec, fitting_devices, local_copy,
+                                          make_mesh, plan_global_batches, replicate, sub_spec)
 from gisnet_jax.training.step import (eval_variables, init_state, make_bn_recompute, make_optimizer,
                                       make_train_step, start_from, step_weights)
 from gisnet_jax.training.workdir import (check_workdir_config, initial_variables, record_extension, result_record,
@@ -70,12 +70,14 @@ class Run:
 
 
 def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress: bool = True,
-                       on_step=None, devices: int | None = None) -> dict:
+                       on_step=None, devices: int | str | None = None) -> dict:
     """Trains `config` in `workdir` (resuming when it holds the same run) and returns results.json's dict.
 
     `on_step(step, metrics)`, if given, is called after every training step. `devices`: split
-    each batch across this many devices (default: every device of every process when several
-    processes run, else one); see `gisnet_jax.training.sharding`.
+    each batch across this many devices; "auto": as many as there are and the batch's
+    sub-batches allow (one for mats-gan, bc_gru and gail_gru); default: every device of every
+    process when several processes run, else one. The numbers do not depend on it (see
+    `gisnet_jax.training.sharding`); validation and test scoring run on one device.
 
     A Ctrl-C (SIGINT) while it trains finishes the step, saves it and raises `Interrupted`
     with that step; one before the first checkpoint removes the workdir it made.
@@ -104,10 +106,7 @@ def _train_and_evaluate(config: Config, workdir: Path, log, progress: bool, on_s
     model = create_model(mcfg)
     prep, data_desc = _load_data_once(config, log)
     spec, eval_spec = sub_spec(prep, tc.batch_size, tc.batch_shards), batch_spec(prep, tc.eval_batch_size)
-    mesh = _mesh(tc.batch_shards, spec, devices)
-    if mesh is not None and (mcfg.adversarial or mcfg.policy):  # before anything is written
-        raise GisnetError(f"{mcfg.name} trains on one device (its discriminator's step is not sharded): give "
-                          "--devices 1")
+    mesh = _mesh(config, spec, devices)  # before anything is written
     primary = jax.process_index() == 0
     train_idx, val_idx, test_idx = (prep.split_indices(s) for s in ("train", "val", "test"))
     check_splits(prep, tc.batch_size, source=data_desc)  # also a cache prepared for a smaller batch
@@ -166,16 +165,27 @@ def _write_results(workdir: Path, res: dict, results: dict, data_desc: str) -> N
     write_atomic_text(workdir / "rmse_table.md", rmse_table_md([results], data_desc, results["options"]))
 
 
-def _mesh(batch_shards: int, sub: BatchSpec, devices: int | None):
-    """The device mesh of the run (None: one device, no sharding)."""
-    n = devices or (jax.device_count() if jax.process_count() > 1 else 1)
+def _mesh(config: Config, sub: BatchSpec, devices: int | str | None):
+    """The device mesh of the run (None: one device, no sharding). With several processes,
+    every device of every process; else `devices` of this process's ("auto": as many as can
+    share the batch's sub-batches, one for the models whose step is not sharded)."""
+    tc = config.train
+    unsharded = config.model.adversarial or config.model.policy
+    if jax.process_count() > 1:
+        n = jax.device_count()
+    elif devices == "auto":
+        n = 1 if unsharded else fitting_devices(jax.device_count(), tc.batch_shards, sub.batch_size)
+    else:
+        n = devices or 1
     if n == 1:
         return None
-    if n != jax.device_count():
-        raise GisnetError(f"--devices {n}: this run sees {jax.device_count()} devices ({jax.local_device_count()} "
-                          f"in each of {jax.process_count()} processes)")
-    device_spec(sub, batch_shards, n)  # checks that the shards can be shared out
-    return make_mesh()
+    if unsharded:
+        raise GisnetError(f"{config.model.name} trains on one device (its discriminator's step is not sharded): "
+                          "give --devices 1")
+    if n > jax.device_count():
+        raise GisnetError(f"--devices {n}: this process sees {jax.device_count()} devices")
+    device_spec(sub, tc.batch_shards, n)  # checks that the shards can be shared out
+    return make_mesh(n)
 
 
 def _load_data_once(config: Config, log):

@@ -23,7 +23,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from gisnet_jax.data.batching import Batch, BatchSpec, make_batch, nbr_budget, plan_batches
 from gisnet_jax.errors import GisnetError
 
-__all__ = ["AXIS", "configure_local_devices", "start_distributed", "make_mesh", "sub_spec", "plan_global_batches",
+__all__ = ["AXIS", "usable_cores", "parse_devices", "fitting_devices", "configure_local_devices",
+           "start_distributed", "make_mesh", "sub_spec", "plan_global_batches",
            "device_spec", "device_parts", "concat_batches", "split_batch", "replicate", "local_copy", "GlobalBatches"]
 
 AXIS = "data"
@@ -31,8 +32,43 @@ AXIS = "data"
 NEIGHBOUR_FIELDS = ("nbr_hist", "nbr_cell", "nbr_scene", "nbr_mask", "nbr_fut", "nbr_fut_mask", "nbr_dims")
 
 
-def configure_local_devices(n: int) -> None:
-    """Makes `n` CPU devices in this process (call before anything touches a JAX backend)."""
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, as a batch scheduler sets it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def parse_devices(text: str) -> int | str:
+    """A --devices value: "auto" or a count of 1 or more."""
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected auto or a device count of 1 or more, got {text!r}")
+    return n
+
+
+def fitting_devices(available: int, shards: int, sub_size: int) -> int:
+    """The most devices, up to `available`, that can share batches of `shards` sub-batches of
+    `sub_size` scenes (see `device_spec`)."""
+    for n in range(available, 1, -1):
+        if shards % n == 0 or (n % shards == 0 and sub_size % (n // shards) == 0):
+            return n
+    return 1
+
+
+def configure_local_devices(devices: int | str, coordinator: str | None = None) -> None:
+    """Makes `devices` CPU devices in this process ("auto": one per usable core, or one when
+    the process joins others: `coordinator` given, or under SLURM); call before anything
+    touches a JAX backend. With GPUs, the GPUs are the devices and this changes nothing."""
+    n = (1 if _joins_others(coordinator) else usable_cores()) if devices == "auto" else devices
     if n > 1:
         jax.config.update("jax_num_cpu_devices", n)
 
@@ -43,13 +79,11 @@ def start_distributed(coordinator: str | None, num_processes: int | None, proces
     detected under SLURM (more than one task) with no arguments. Returns True when joined.
 
     The timeouts bound how long a process waits for a missing or dead peer."""
-    explicit = coordinator is not None
-    slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
-    if not (explicit or slurm):
+    if not _joins_others(coordinator):
         return False
     kw = dict(initialization_timeout=timeout_s, heartbeat_timeout_seconds=max(10, timeout_s // 4),
               shutdown_timeout_seconds=30)
-    if explicit:
+    if coordinator is not None:
         if num_processes is None or process_id is None:
             raise GisnetError("--coordinator needs --num-processes and --process-id")
         jax.distributed.initialize(coordinator, num_processes=num_processes, process_id=process_id, **kw)
@@ -58,9 +92,13 @@ def start_distributed(coordinator: str | None, num_processes: int | None, proces
     return True
 
 
-def make_mesh() -> Mesh:
-    """A one-axis mesh over every device of every process."""
-    return Mesh(np.array(jax.devices()), (AXIS,))
+def _joins_others(coordinator: str | None) -> bool:
+    return coordinator is not None or int(os.environ.get("SLURM_NTASKS", "1")) > 1
+
+
+def make_mesh(n: int | None = None) -> Mesh:
+    """A one-axis mesh over the first `n` devices (default: every device of every process)."""
+    return Mesh(np.array(jax.devices()[:n]), (AXIS,))
 
 
 def sub_spec(prep, batch_size: int, shards: int) -> BatchSpec:
