@@ -20,6 +20,7 @@ import sys
 
 from gisnet_jax.ablation import DEFAULT_VARIANTS, VARIANTS, ablation_summary, merge_ablation, run_ablation
 from gisnet_jax.cli import add_config_flags, given_fields, run_cli
+from gisnet_jax.training.sharding import configure_local_devices, parse_devices
 
 
 def main(argv=None):
@@ -35,11 +36,15 @@ def main(argv=None):
                                                        "the parameters of that sweep's run of the same variant and "
                                                        "seed (fine-tuning; not in the paper)")
     p.add_argument("--no-progress", action="store_true", help="plain log lines instead of progress bars")
+    p.add_argument("--devices", type=parse_devices, default="auto",
+                   help="devices that share each training batch, as train_ngsim's (default auto: one CPU device per "
+                        "core, as many as --batch-shards allows)")
     part = p.add_mutually_exclusive_group()
     part.add_argument("--shard", type=_shard, metavar="I/N", help="train only every N-th (variant, seed) pair from "
                                                                   "the I-th (0-based), for job arrays")
     part.add_argument("--merge", action="store_true", help="summarise the finished runs of every part; trains nothing")
     a = p.parse_args(argv)
+    configure_local_devices(a.devices)  # before anything starts a JAX backend
     given = given_fields(a)
     # the command that trains the sweep, recorded in ablation.json (a part's --shard or --merge left out)
     args = list(sys.argv[1:] if argv is None else argv)
@@ -50,7 +55,7 @@ def main(argv=None):
         res = merge_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, command)
     else:
         res = run_ablation(a.workdir, a.models, a.seeds, a.preset, given, a.init_from, progress=not a.no_progress,
-                           shard=a.shard, command=command)
+                           shard=a.shard, command=command, devices=a.devices)
         if res is None:
             return
     print(ablation_summary(res))

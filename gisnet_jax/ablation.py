@@ -69,7 +69,8 @@ def variant_config(variant: str, seed: int, preset: str = "default", given: dict
 
 def run_ablation(workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), preset: str = "default",
                  given: dict | None = None, init_from: str | None = None, log=print, progress: bool = True,
-                 shard: tuple[int, int] | None = None, command: str | None = None) -> dict | None:
+                 shard: tuple[int, int] | None = None, command: str | None = None,
+                 devices: int | str | None = None) -> dict | None:
     """Trains every variant for every seed (each in workdir/<variant>-seed<k>, resumable), then
     writes ablation.json and ablation.md.
 
@@ -79,7 +80,7 @@ def run_ablation(workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), pre
 
     `shard` = (i, n): train only every n-th (variant, seed) pair from the i-th, for job
     arrays; nothing is summarised (`merge_ablation` does that once every part is done).
-    `command`: the command line, recorded in ablation.json."""
+    `command`: the command line, recorded in ablation.json. `devices`: as `train_and_evaluate`'s."""
     pairs = _pairs(variants, seeds)
     if shard is not None:
         i, n = shard
@@ -99,7 +100,7 @@ def run_ablation(workdir: str | Path, variants=DEFAULT_VARIANTS, seeds=(0,), pre
     for v, seed, wd, cfg in runs:
         log(f"{v} seed {seed}: {wd}")
         # a finished run is reused, an interrupted one resumed, a shorter one extended
-        train_and_evaluate(cfg, wd, log=log, progress=progress)
+        train_and_evaluate(cfg, wd, log=log, progress=progress, devices=devices)
     if shard is not None:
         log(f"part {shard[0]}/{shard[1]} done ({len(pairs)} runs); when every part is done: the same command with "
             "--merge instead of --shard")

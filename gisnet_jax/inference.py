@@ -37,6 +37,8 @@ from gisnet_jax.evaluate import FT_TO_M
 __all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems"]
 
 SCENE_BUCKETS = (1, 8, 32, 128, 512, 1024)
+# from this many scenes on, `Predictor.predict` splits a call across this process's CPU devices
+SHARD_MIN_SCENES = 256
 
 
 class PredictorInputError(GisnetError):
@@ -93,6 +95,8 @@ class Predictor:
         self._fn = jax.jit(functools.partial(_apply, model), **inference_compiler_options())
         self._policy_fn = jax.jit(functools.partial(_apply_policy, model), **inference_compiler_options())
         self.compiled_shapes: set = set()
+        self.cpu_devices = jax.devices("cpu")
+        self._sharded = None  # (the function over every CPU device, the variables placed on each)
 
     # -- validation ---------------------------------------------------------------------
     @staticmethod
@@ -192,6 +196,9 @@ class Predictor:
         scale = UNITS[units]
         hist, nbr_hist, nbr_cell, nbr_scene = self._validate(hist, nbr_hist, nbr_cell, nbr_scene, scale, check)
         b, n = len(hist), len(nbr_hist)
+        if b >= SHARD_MIN_SCENES and len(self.cpu_devices) > 1 and not (joint or policy):
+            raw = self._predict_sharded(hist, nbr_hist, nbr_cell, nbr_scene)
+            return self._outputs(raw, None, b, n, scale, all_agents, return_distribution)
         B, N = _bucket(b, SCENE_BUCKETS), _nbr_bucket(n)
         # padded host arrays go straight into the jitted call: an explicit device_put of the
         # batch cost more than the whole rest of this function (about 0.2 ms for one scene)
@@ -209,10 +216,15 @@ class Predictor:
             raw = self._policy_fn(*args, *_replay_inputs(nbr_fut, dims, nbr_dims, markings, nbr_hist, b, n, B, N, scale))
         else:
             raw = self._fn(*args, _road(road, b, B)) if joint else self._fn(*args)
+        return self._outputs(raw, raw, b, n, scale, all_agents, return_distribution)
+
+    @staticmethod
+    def _outputs(raw, joint_raw, b: int, n: int, scale: float, all_agents: bool, return_distribution: bool):
+        """What `predict` returns, from the model's padded output `raw`."""
         out = np.asarray(raw["pred"] if isinstance(raw, dict) else raw)[:b]
         mean = out[..., :2] / np.float32(scale)
         if all_agents:
-            return {"target": mean, "neighbours": np.asarray(raw["nbr_pred"])[:n, :, :2] / np.float32(scale)}
+            return {"target": mean, "neighbours": np.asarray(joint_raw["nbr_pred"])[:n, :, :2] / np.float32(scale)}
         if not return_distribution:
             return mean
         dist = {"mean": mean, "sigma": out[..., 2:4] / np.float32(scale), "rho": out[..., 4]}
@@ -221,6 +233,38 @@ class Predictor:
             dist.update(mode_mean=modes[..., :2] / np.float32(scale), mode_sigma=modes[..., 2:4] / np.float32(scale),
                         mode_rho=modes[..., 4], mode_prob=np.exp(np.asarray(raw["mode_logp"])[:b]))
         return dist
+
+    def _predict_sharded(self, hist, nbr_hist, nbr_cell, nbr_scene):
+        """The model's output for `hist`'s scenes, split into one contiguous part per CPU device
+        (each with its own neighbours, all padded to one shape) and run side by side; the
+        parts' outputs concatenated in order, as one call's would be."""
+        d = len(self.cpu_devices)
+        if self._sharded is None:
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+            mesh = Mesh(np.array(self.cpu_devices), ("scenes",))
+            local = lambda v, *a: jax.tree.map(lambda x: x[None], _apply(self.model, v, *(x[0] for x in a)))
+            fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(),) + (P("scenes"),) * 5,
+                                       out_specs=P("scenes"), check_vma=False), **inference_compiler_options())
+            self._sharded = fn, jax.device_put(self.variables, NamedSharding(mesh, P()))
+        fn, variables = self._sharded
+        b = len(hist)
+        edges = np.linspace(0, b, d + 1).round().astype(int)
+        parts = [np.flatnonzero((nbr_scene >= lo) & (nbr_scene < hi)) for lo, hi in zip(edges[:-1], edges[1:])]
+        B, N = _bucket(int(np.diff(edges).max()), SCENE_BUCKETS), _nbr_bucket(max(len(p) for p in parts))
+        hist_p = np.zeros((d, B, T_HIST, 2), np.float32)
+        nbr_p = np.zeros((d, N, T_HIST, 2), np.float32)
+        cell_p, scene_p = np.zeros((d, N), np.int32), np.zeros((d, N), np.int32)
+        counts = np.zeros((d, 2), np.int32)
+        for j, (lo, hi, sel) in enumerate(zip(edges[:-1], edges[1:], parts)):
+            hist_p[j, :hi - lo] = hist[lo:hi]
+            nbr_p[j, :len(sel)], cell_p[j, :len(sel)] = nbr_hist[sel], nbr_cell[sel]
+            scene_p[j, :len(sel)] = nbr_scene[sel] - lo
+            counts[j] = hi - lo, len(sel)
+        self.compiled_shapes.add((d, B, N))
+        raw = jax.tree.map(np.asarray, fn(variables, hist_p, nbr_p, cell_p, scene_p, counts))
+        return jax.tree.map(lambda x: np.concatenate([x[j, :hi - lo] for j, (lo, hi) in
+                                                      enumerate(zip(edges[:-1], edges[1:]))]), raw)
 
     def predict_scene(self, hist, nbr_hist=None, nbr_cell=None, *, units: str = "ft",
                       check: bool = True, return_distribution: bool = False, all_agents: bool = False, road=None,
