@@ -156,3 +156,22 @@ def test_vehicles_ahead_of_the_grid_only_for_a_model_trained_with_them(predictor
         ahead.predict_scene(hist, far + [0.0, 60.0], cells)
     with pytest.raises(PredictorInputError, match="values 34..40, expected 0..39"):
         ahead.predict_scene(hist, far, np.r_[cell, 39, 40])
+
+
+@pytest.mark.skipif(jax.device_count("cpu") < 2, reason="needs 2 CPU devices (tests/conftest.py makes them)")
+def test_a_large_call_is_split_across_devices_and_predicts_as_one(predictor, prepared, monkeypatch):
+    """From SHARD_MIN_SCENES scenes on, a call runs as one part per CPU device, each with its
+    own neighbours (here the scenes' counts differ, so the parts' neighbour slots do); the
+    predictions are those of one call on one device, to float rounding, in the same order."""
+    import gisnet_jax.inference as inference
+
+    b = small_batch(prepared[0], 256, split="test")
+    n = int(b.nbr_mask.sum())
+    args = (b.hist, b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n])
+    split = predictor.predict(*args, check=False)
+    assert any(len(s) == 3 for s in predictor.compiled_shapes)  # (devices, scenes, neighbour slots)
+    monkeypatch.setattr(inference, "SHARD_MIN_SCENES", 10 ** 9)
+    whole = predictor.predict(*args, check=False)
+    assert split.shape == whole.shape == (256, 25, 2)
+    np.testing.assert_allclose(split, whole, rtol=1e-5, atol=1e-3)
+    assert not np.allclose(split[:128], split[128:])  # each part predicted its own scenes

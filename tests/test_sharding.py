@@ -223,3 +223,30 @@ def test_one_and_two_devices_give_the_same_test_rmse(synth_dir, tmp_path):
     one, two = (train_and_evaluate(cfg, tmp_path / f"d{n}", devices=n, **quiet) for n in (1, 2))
     assert one["train_steps"] == two["train_steps"] == 40
     np.testing.assert_allclose(two["rmse_m"], one["rmse_m"], rtol=1e-3)
+
+
+def test_auto_takes_the_most_devices_the_sub_batches_allow(prepared):
+    """--devices auto: every device that can share the batch's sub-batches (the count divides
+    the shard count, or is a multiple of it that divides the sub-batch); one for the models
+    whose step is not sharded; a count that cannot share them is refused with the rule."""
+    import argparse
+
+    from gisnet_jax.errors import GisnetError
+    from gisnet_jax.training.loop import _mesh
+    from gisnet_jax.training.sharding import fitting_devices, parse_devices
+
+    assert [fitting_devices(n, 2, 64) for n in (1, 2, 3, 4, 5, 6, 8)] == [1, 2, 2, 4, 4, 4, 8]
+    assert fitting_devices(8, 2, 6) == 6 and fitting_devices(3, 3, 5) == 3
+    assert parse_devices("auto") == "auto" and parse_devices("3") == 3
+    for bad in ("0", "two"):
+        with pytest.raises(argparse.ArgumentTypeError, match="expected auto or a device count"):
+            parse_devices(bad)
+    sub = sub_spec(prepared[0], 32, 2)
+    if jax.device_count() >= 2:
+        assert _mesh(make_config(), sub, "auto").size == 2
+    assert _mesh(make_config(model="bc_gru"), sub, "auto") is None
+    assert _mesh(make_config(), sub, 1) is None
+    with pytest.raises(GisnetError, match="bc_gru trains on one device"):
+        _mesh(make_config(model="bc_gru"), sub, 2)
+    with pytest.raises(GisnetError, match="this process sees"):
+        _mesh(make_config(), sub, jax.device_count() + 1)

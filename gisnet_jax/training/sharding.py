@@ -4,9 +4,13 @@ A global batch is `batch_shards` sub-batches, each planned like a single-device 
 batch_size / batch_shards scenes with its own neighbour budget (so segment sums and the grid
 scatter stay on one device). On D devices each device gets batch_shards / D whole
 sub-batches (D <= batch_shards) or a 1 / (D / batch_shards) slice of one (D > batch_shards);
-either way the global batch, and so every number of the step, is the same on any device
-count that divides or is divided by batch_shards. A run can therefore resume on another
-device count and continue as it would have.
+either way the global batch is the same on any device count that divides or is divided by
+batch_shards, and so is every number of the step, to float rounding (XLA orders a
+reduction by how it fuses it, which differs between the programs; tests/test_sharding.py
+holds the two to 1e-4 over 20 steps). A run can therefore resume on another device count
+and continue as it would have. `batch_shards` is the run's (a config field, 2 by default),
+not the device count's, and `--devices auto` takes as many devices as can share it
+(`fitting_devices`).
 
 Processes: each builds only the device parts of its own devices
 (`jax.make_array_from_process_local_data`); parameters and optimiser state are replicated.
@@ -214,4 +218,6 @@ class GlobalBatches:
     def __call__(self, subs: list) -> Batch:
         parts = device_parts(self.prep, subs, self.sub, self.n, self.local)
         local = Batch(*(None if x[0] is None else np.stack(x) for x in zip(*parts)))
+        if jax.process_count() == 1:  # one transfer per field: a third less host time a step
+            return jax.device_put(local, self.sharding)
         return jax.tree.map(lambda x: jax.make_array_from_process_local_data(self.sharding, x), local)
