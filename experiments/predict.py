@@ -7,7 +7,8 @@ t_s, the predicted position in the data's road frame (x_ft across, y_ft along th
 NGSIM's Local_X and Local_Y) and relative to the target at t (dx_ft, dy_ft), the truth
 relative to the target where its track has it (true_dx_ft, true_dy_ft), and for a Gaussian
 head sigma_x_ft, sigma_y_ft, rho and, with maneuvers, each mode's probability (p_mode0 ...).
-The predictions are the run's Predictor's, with its input checks. The file is written under a
+The predictions are the run's Predictor's, with its input checks, on one CPU device per
+core. The file is written under a
 temporary name and renamed when complete.
 """
 
@@ -28,6 +29,9 @@ def main(argv=None):
     p.add_argument("--batch-size", type=int, default=1024, help="scenes per predictor call (default 1024)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
+    from gisnet_jax.training.sharding import configure_local_devices
+
+    configure_local_devices("auto")  # a call of 256 scenes or more runs across the CPU devices
     from gisnet_jax.predictions import predict_to_file
 
     frame, out = predict_to_file(a.workdir, a.data_dir, a.split, a.out, a.batch_size, progress=not a.no_progress)

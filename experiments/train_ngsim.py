@@ -30,9 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_flags(p)
     s = p.add_argument_group("devices and processes (README, Scaling out)")
     s.add_argument("--devices", type=parse_devices, default="auto",
-                   help="devices that share each training batch: auto (default) makes one CPU device per usable "
-                        "core (one per process in a run of several) and trains on as many as --batch-shards "
-                        "allows; 1 trains on one. A run's numbers do not depend on it (README, Scaling out)")
+                   help="auto (default: one per core) or a count of devices")
     s.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, for a run of several processes")
     s.add_argument("--num-processes", type=int, help="processes of the run (with --coordinator)")
     s.add_argument("--process-id", type=int, help="this process's number, 0 .. num-processes - 1")

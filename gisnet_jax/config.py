@@ -239,10 +239,8 @@ class TrainConfig:
     bn_batches: int = opt(8, "training batches (of eval_batch_size) for the batch-norm statistics at each "
                              "evaluation", check=_NON_NEGATIVE)
     keep_checkpoints: int = opt(3, "latest checkpoints kept (the best is kept besides)", check=_POSITIVE)
-    batch_shards: int = opt(2, "sub-batches per batch, each with its own neighbour budget; a run's numbers "
-                               "depend on it, not on the device count: D devices hold batch_shards / D of them "
-                               "each, or a 1 / (D / batch_shards) slice of one", check=_POSITIVE,
-                            flag="--batch-shards")
+    batch_shards: int = opt(2, "sub-batches per batch, each with its own neighbour budget; a run's numbers depend "
+                               "on it, not on --devices", check=_POSITIVE, flag="--batch-shards")
     mse_steps: int | None = opt(None, "with --head gaussian: MSE steps before the NLL (none: half of training)",
                                 check=(lambda v: v is None or v >= 0, "0 or more"))
     step_weight_power: float = opt(2.0, "weigh future step k's loss by (k + 1)^-P, scaled to mean 1 (not in the "
