@@ -182,7 +182,7 @@ def add_sweep(base: dict, extra: dict, where: str = "the sweep") -> dict:
 
 
 def load_sweeps() -> dict:
-    found = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json"))}
+    found = {p.stem: json.loads(p.read_text()) for p in sorted(RESULTS.glob("*.json")) if p != TESTS}  # sweeps only
     return {k: found[k] for k in [*[s for s in SWEEPS if s in found], *[s for s in found if s not in SWEEPS]]}
 
 
