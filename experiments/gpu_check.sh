@@ -3,6 +3,7 @@
 #
 #     bash experiments/gpu_check.sh [OUT_DIR]          # default OUT_DIR: $OUT, else gpu-check
 #
+# with $PYTHON (default: python) the interpreter that has JAX.
 # Writes OUT_DIR/devices.txt (what JAX sees), OUT_DIR/bench.json and bench.log
 # (experiments.bench: training on the GPU, the CPU predictor beside it, the PyTorch
 # reference on this interpreter's torch when it has one) and OUT_DIR/run/ with run.log (a
@@ -13,22 +14,23 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-${OUT:-gpu-check}}
+py=${PYTHON:-python}
 mkdir -p "$out"
-if ! python -c "import jraph" 2>/dev/null && [ -n "${WHEELS:-}" ]; then
-  python -m pip install --quiet --no-index --find-links "$WHEELS" jraph
+if ! "$py" -c "import jraph" 2>/dev/null && [ -n "${WHEELS:-}" ]; then
+  "$py" -m pip install --quiet --no-index --find-links "$WHEELS" jraph
 fi
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
-python - > "$out/devices.txt" 2>&1 <<'EOF'
+"$py" - > "$out/devices.txt" 2>&1 <<'EOF'
 import jax
 print("jax", jax.__version__, "backend", jax.default_backend())
 print(jax.devices())
 EOF
 cat "$out/devices.txt"
 torch=()
-python -c "import torch" 2>/dev/null && torch=(--torch-python "$(command -v python)")
-timeout 300 python -m experiments.bench --prepare-files 0 --devices 1 --json "$out/bench.json" "${torch[@]}" \
+"$py" -c "import torch" 2>/dev/null && torch=(--torch-python "$(command -v "$py")")
+timeout 300 "$py" -m experiments.bench --prepare-files 0 --devices 1 --json "$out/bench.json" "${torch[@]}" \
   > "$out/bench.log" 2>&1
 echo "bench: exit $? (the last lines of $out/bench.log:)"; tail -n 12 "$out/bench.log"
-timeout 240 python -m experiments.train_ngsim --max-steps 300 --no-progress --workdir "$out/run" \
+timeout 240 "$py" -m experiments.train_ngsim --max-steps 300 --no-progress --workdir "$out/run" \
   > "$out/run.log" 2>&1
 echo "run: exit $?"; tail -n 4 "$out/run.log"
