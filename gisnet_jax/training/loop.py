@@ -17,6 +17,7 @@ import json
 import math
 import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -251,6 +252,7 @@ def train_loop(run: Run, state, meta: dict, progress: bool = True, on_step=None)
     train_step = make_train_step(model, run.tx, cfg.ema, nll_from, weights, cfg.maneuver_weight, cfg.nll_beta,
                                  mesh=run.mesh, total_steps=run.total)
     validator = _Validator(run)
+    validator.warm_up(state)
     batches = _Batches(run)
     out = _Progress(run, step, progress)
     window = []
@@ -358,6 +360,25 @@ class _Validator:
         self.run, self.eval_step, self.recompute_bn = run, make_eval_step(run.model), make_bn_recompute(run.model)
         bn_idx = np.sort(epoch_order(run.train_idx, cfg.seed, 1_000_005, True)[: cfg.bn_batches * cfg.eval_batch_size])
         self.bn_batches = list(iterate_batches(run.prep, bn_idx, run.eval_spec, shuffle=False)) if cfg.bn_batches else []
+
+    def warm_up(self, state) -> threading.Thread:
+        """Compiles the evaluation programs (batch-norm statistics, scoring) in a thread, beside
+        the train step's compilation and first steps, on a copy of the variables (the step
+        donates the state's)."""
+        variables = jax.tree.map(jnp.copy, local_copy(eval_variables(state)))
+        spec, val_idx = self.run.eval_spec, self.run.val_idx
+
+        def compile_both():
+            try:
+                batch = next(iterate_batches(self.run.prep, val_idx[: spec.batch_size], spec, shuffle=False))
+                jax.block_until_ready(self.eval_step(variables, batch))
+                jax.block_until_ready(self.recompute_bn(variables, self.bn_batches[:1]))
+            except Exception:  # the evaluation itself compiles them then, and reports what fails
+                pass
+
+        thread = threading.Thread(target=compile_both, name="compile-evaluation", daemon=True)
+        thread.start()
+        return thread
 
     def __call__(self, state, step: int):
         # evaluation runs on one local device of each process, from a copy of the replicated state
