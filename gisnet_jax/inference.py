@@ -198,33 +198,25 @@ class Predictor:
         b, n = len(hist), len(nbr_hist)
         if b >= SHARD_MIN_SCENES and len(self.cpu_devices) > 1 and not (joint or policy):
             raw = self._predict_sharded(hist, nbr_hist, nbr_cell, nbr_scene)
-            return self._outputs(raw, None, b, n, scale, all_agents, return_distribution)
+            return self._outputs(raw, b, n, scale, all_agents, return_distribution)
         B, N = _bucket(b, SCENE_BUCKETS), _nbr_bucket(n)
         # padded host arrays go straight into the jitted call: an explicit device_put of the
         # batch cost more than the whole rest of this function (about 0.2 ms for one scene)
-        hist_p = np.zeros((B, T_HIST, 2), np.float32)
-        hist_p[:b] = hist
-        nbr_p = np.zeros((N, T_HIST, 2), np.float32)
-        nbr_p[:n] = nbr_hist
-        cell_p = np.zeros(N, np.int32)
-        cell_p[:n] = nbr_cell
-        scene_p = np.zeros(N, np.int32)
-        scene_p[:n] = nbr_scene
         self.compiled_shapes.add((B, N))
-        args = (self.variables, hist_p, nbr_p, cell_p, scene_p, np.array([b, n], np.int32))
+        args = (self.variables, *_padded(hist, nbr_hist, nbr_cell, nbr_scene, B, N))
         if policy:
             raw = self._policy_fn(*args, *_replay_inputs(nbr_fut, dims, nbr_dims, markings, nbr_hist, b, n, B, N, scale))
         else:
             raw = self._fn(*args, _road(road, b, B)) if joint else self._fn(*args)
-        return self._outputs(raw, raw, b, n, scale, all_agents, return_distribution)
+        return self._outputs(raw, b, n, scale, all_agents, return_distribution)
 
     @staticmethod
-    def _outputs(raw, joint_raw, b: int, n: int, scale: float, all_agents: bool, return_distribution: bool):
+    def _outputs(raw, b: int, n: int, scale: float, all_agents: bool, return_distribution: bool):
         """What `predict` returns, from the model's padded output `raw`."""
         out = np.asarray(raw["pred"] if isinstance(raw, dict) else raw)[:b]
         mean = out[..., :2] / np.float32(scale)
         if all_agents:
-            return {"target": mean, "neighbours": np.asarray(joint_raw["nbr_pred"])[:n, :, :2] / np.float32(scale)}
+            return {"target": mean, "neighbours": np.asarray(raw["nbr_pred"])[:n, :, :2] / np.float32(scale)}
         if not return_distribution:
             return mean
         dist = {"mean": mean, "sigma": out[..., 2:4] / np.float32(scale), "rho": out[..., 4]}
@@ -252,17 +244,10 @@ class Predictor:
         edges = np.linspace(0, b, d + 1).round().astype(int)
         parts = [np.flatnonzero((nbr_scene >= lo) & (nbr_scene < hi)) for lo, hi in zip(edges[:-1], edges[1:])]
         B, N = _bucket(int(np.diff(edges).max()), SCENE_BUCKETS), _nbr_bucket(max(len(p) for p in parts))
-        hist_p = np.zeros((d, B, T_HIST, 2), np.float32)
-        nbr_p = np.zeros((d, N, T_HIST, 2), np.float32)
-        cell_p, scene_p = np.zeros((d, N), np.int32), np.zeros((d, N), np.int32)
-        counts = np.zeros((d, 2), np.int32)
-        for j, (lo, hi, sel) in enumerate(zip(edges[:-1], edges[1:], parts)):
-            hist_p[j, :hi - lo] = hist[lo:hi]
-            nbr_p[j, :len(sel)], cell_p[j, :len(sel)] = nbr_hist[sel], nbr_cell[sel]
-            scene_p[j, :len(sel)] = nbr_scene[sel] - lo
-            counts[j] = hi - lo, len(sel)
+        padded = [_padded(hist[lo:hi], nbr_hist[sel], nbr_cell[sel], nbr_scene[sel] - lo, B, N)
+                  for lo, hi, sel in zip(edges[:-1], edges[1:], parts)]
         self.compiled_shapes.add((d, B, N))
-        raw = jax.tree.map(np.asarray, fn(variables, hist_p, nbr_p, cell_p, scene_p, counts))
+        raw = jax.tree.map(np.asarray, fn(variables, *(np.stack(x) for x in zip(*padded))))
         return jax.tree.map(lambda x: np.concatenate([x[j, :hi - lo] for j, (lo, hi) in
                                                       enumerate(zip(edges[:-1], edges[1:]))]), raw)
 
@@ -284,6 +269,21 @@ class Predictor:
         if all_agents:
             return {"target": out["target"][0], "neighbours": out["neighbours"]}
         return {k: v[0] for k, v in out.items()} if return_distribution else out[0]
+
+
+def _padded(hist, nbr_hist, nbr_cell, nbr_scene, B: int, N: int) -> tuple:
+    """(hist [B, 16, 2], nbr_hist [N, 16, 2], nbr_cell [N], nbr_scene [N], counts [2]): the
+    inputs zero-padded to B scenes and N neighbour slots, and how many of each are real."""
+    b, n = len(hist), len(nbr_hist)
+    hist_p = np.zeros((B, T_HIST, 2), np.float32)
+    hist_p[:b] = hist
+    nbr_p = np.zeros((N, T_HIST, 2), np.float32)
+    nbr_p[:n] = nbr_hist
+    cell_p = np.zeros(N, np.int32)
+    cell_p[:n] = nbr_cell
+    scene_p = np.zeros(N, np.int32)
+    scene_p[:n] = nbr_scene
+    return hist_p, nbr_p, cell_p, scene_p, np.array([b, n], np.int32)
 
 
 def _road(road, b: int, B: int) -> np.ndarray:

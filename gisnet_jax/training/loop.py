@@ -361,7 +361,7 @@ class _Validator:
         bn_idx = np.sort(epoch_order(run.train_idx, cfg.seed, 1_000_005, True)[: cfg.bn_batches * cfg.eval_batch_size])
         self.bn_batches = list(iterate_batches(run.prep, bn_idx, run.eval_spec, shuffle=False)) if cfg.bn_batches else []
 
-    def warm_up(self, state) -> threading.Thread:
+    def warm_up(self, state) -> None:
         """Compiles the evaluation programs (batch-norm statistics, scoring) in a thread, beside
         the train step's compilation and first steps, on a copy of the variables (the step
         donates the state's)."""
@@ -376,9 +376,7 @@ class _Validator:
             except Exception:  # the evaluation itself compiles them then, and reports what fails
                 pass
 
-        thread = threading.Thread(target=compile_both, name="compile-evaluation", daemon=True)
-        thread.start()
-        return thread
+        threading.Thread(target=compile_both, name="compile-evaluation", daemon=True).start()
 
     def __call__(self, state, step: int):
         # evaluation runs on one local device of each process, from a copy of the replicated state

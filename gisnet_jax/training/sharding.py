@@ -62,10 +62,13 @@ def parse_devices(text: str) -> int | str:
 def fitting_devices(available: int, shards: int, sub_size: int) -> int:
     """The most devices, up to `available`, that can share batches of `shards` sub-batches of
     `sub_size` scenes (see `device_spec`)."""
-    for n in range(available, 1, -1):
-        if shards % n == 0 or (n % shards == 0 and sub_size % (n // shards) == 0):
-            return n
-    return 1
+    return next((n for n in range(available, 1, -1) if _shares(n, shards, sub_size)), 1)
+
+
+def _shares(devices: int, shards: int, sub_size: int) -> bool:
+    """Whether `devices` can share `shards` sub-batches of `sub_size` scenes: whole sub-batches
+    each, or equal slices of one."""
+    return shards % devices == 0 or (devices % shards == 0 and sub_size % (devices // shards) == 0)
 
 
 def configure_local_devices(devices: int | str, coordinator: str | None = None) -> None:
@@ -122,13 +125,13 @@ def plan_global_batches(counts: np.ndarray, order: np.ndarray, sub: BatchSpec, s
 
 def device_spec(sub: BatchSpec, shards: int, devices: int) -> BatchSpec:
     """The batch shape on each device."""
+    if not _shares(devices, shards, sub.batch_size):
+        raise GisnetError(f"{devices} devices cannot share batches of {shards} shards of {sub.batch_size} scenes: the "
+                      "device count must divide the shard count or be a multiple of it that divides the shard size")
     if shards % devices == 0:
         k = shards // devices
         return BatchSpec(sub.batch_size * k, sub.nbr_budget * k)
-    if devices % shards == 0 and sub.batch_size % (devices // shards) == 0:
-        return BatchSpec(sub.batch_size // (devices // shards), sub.nbr_budget)
-    raise GisnetError(f"{devices} devices cannot share batches of {shards} shards of {sub.batch_size} scenes: the "
-                      "device count must divide the shard count or be a multiple of it that divides the shard size")
+    return BatchSpec(sub.batch_size // (devices // shards), sub.nbr_budget)
 
 
 def concat_batches(parts: list[Batch]) -> Batch:
