@@ -11,7 +11,8 @@ Measures, on this machine:
   train_samples_per_s_models  the same for --also-train's models (gail_gru: its GAIL phase)
   sim_vehicle_s_per_s        the replay simulator: simulated seconds of driven vehicles per
                              second (gail_gru's policy, 1,024 scenes, 5 s closed loop)
-  infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor
+  infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor (its lean
+                             path; ..._general: the general path, timed in turn with it)
   infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor
   prepare_rows_per_s         reading + protocol + cache of synthetic NGSIM-size input
                              (6 raw files of 15 simulated minutes, about 0.9 GB; generated
@@ -169,8 +170,9 @@ def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
 
 
 def bench_infer(model_name: str, nbrs: int) -> dict:
-    """One-scene latency through `Predictor.predict_scene`, its input checks included, and
-    batch-1,024 throughput through `Predictor.predict`."""
+    """One-scene latency through `Predictor.predict_scene`, its input checks included (the lean
+    path where the model has one, and beside it, interleaved, the general path), and batch-1,024
+    throughput through `Predictor.predict`."""
     import jax
 
     from gisnet_jax.inference import Predictor
@@ -178,24 +180,29 @@ def bench_infer(model_name: str, nbrs: int) -> dict:
 
     model = create_model(model_config(model_name))
     variables = model.init({"params": jax.random.PRNGKey(0)}, synthetic_batch(1, nbrs, seed=1), train=False)
-    pred = Predictor(model, variables)
+    pred, general = Predictor(model, variables), Predictor(model, variables, lean=False)
     hist1, nbr1, cell1, _ = plausible_scenes(1, nbrs, seed=1)
+    lat = {pred: [], general: []}
     for _ in range(20):
-        pred.predict_scene(hist1[0], nbr1, cell1)
-    lat = []
-    for _ in range(200):
-        t = time.perf_counter()
-        pred.predict_scene(hist1[0], nbr1, cell1)
-        lat.append(time.perf_counter() - t)
-    lat.sort()
+        for p in lat:
+            p.predict_scene(hist1[0], nbr1, cell1)
+    for _ in range(4):  # rounds of each in turn, so that both see the machine's same moments
+        for p, times in lat.items():
+            for _ in range(100):
+                t = time.perf_counter()
+                p.predict_scene(hist1[0], nbr1, cell1)
+                times.append(time.perf_counter() - t)
+    pct = lambda times, q: round(sorted(times)[int(len(times) * q)] * 1e3, 3)
     hist, nbr, cell, scene = plausible_scenes(1024, nbrs, seed=2)
     pred.predict(hist, nbr, cell, scene)
     t = time.perf_counter()
     for _ in range(5):
         pred.predict(hist, nbr, cell, scene)
-    return {"infer_latency_ms_p50": round(lat[len(lat) // 2] * 1e3, 3),
-            "infer_latency_ms_p99": round(lat[int(len(lat) * 0.99)] * 1e3, 3),
-            "infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1)}
+    out = {"infer_latency_ms_p50": pct(lat[pred], 0.5), "infer_latency_ms_p99": pct(lat[pred], 0.99),
+           "infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1)}
+    if pred.lean is not None:
+        out.update(infer_latency_ms_p50_general=pct(lat[general], 0.5), infer_latency_ms_p99_general=pct(lat[general], 0.99))
+    return out
 
 
 def bench_prepare(files: int, minutes: float, fmt: str = "raw") -> dict:

@@ -216,8 +216,10 @@ def bench_table(b: dict) -> str:
     if "sim_vehicle_s_per_s" in b:
         lines.append(f"| the replay simulator: gail_gru driving 1,024 scenes, {b['nbrs_per_scene']} neighbours each | "
                      f"{b['sim_vehicle_s_per_s']:,} simulated vehicle-seconds per second |")
+    general = (f" (the general path, timed in turn: {b['infer_latency_ms_p50_general']} / "
+               f"{b['infer_latency_ms_p99_general']} ms)" if "infer_latency_ms_p50_general" in b else "")
     lines += [f"| one scene through the predictor, p50 / p99 | {b['infer_latency_ms_p50']} / "
-              f"{b['infer_latency_ms_p99']} ms |",
+              f"{b['infer_latency_ms_p99']} ms{general} |",
               f"| batches of 1,024 scenes | {b['infer_samples_per_s_b1024']:,.0f} scenes/s |"]
     for key, what in (("prepare", "the six raw files"), ("prepare_combined", "the same traffic as one combined CSV")):
         if f"{key}_seconds" in b:

@@ -34,7 +34,7 @@ from gisnet_jax.errors import GisnetError
 from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, REACH_FT, T_FUT, T_HIST
 from gisnet_jax.evaluate import FT_TO_M
 
-__all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems"]
+__all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems", "frame_terms"]
 
 SCENE_BUCKETS = (1, 8, 32, 128, 512, 1024)
 # from this many scenes on, `Predictor.predict` splits a call across this process's CPU devices
@@ -87,8 +87,11 @@ def inference_compiler_options() -> dict:
 class Predictor:
     """Wraps a model and its variables; `predict` runs a jitted function on the CPU."""
 
-    def __init__(self, model, variables, model_config=None, graph_ahead_ft: float | None = None):
-        """`graph_ahead_ft`: the run's --graph-ahead (None: neighbours in the grid's cells only)."""
+    def __init__(self, model, variables, model_config=None, graph_ahead_ft: float | None = None,
+                 lean: bool = True):
+        """`graph_ahead_ft`: the run's --graph-ahead (None: neighbours in the grid's cells only);
+        `lean`: `predict_scene` takes the lean path where the model has one (`self.lean`, a
+        `gisnet_jax.lean.LeanScene`, else None)."""
         self.model, self.model_config, self.graph_ahead_ft = model, model_config, graph_ahead_ft
         self.device = jax.devices("cpu")[0]
         self.variables = jax.device_put(variables, self.device)
@@ -97,6 +100,13 @@ class Predictor:
         self.compiled_shapes: set = set()
         self.cpu_devices = jax.devices("cpu")
         self._sharded = None  # (the function over every CPU device, the variables placed on each)
+        self.lean = None
+        cfg = model_config if model_config is not None else getattr(model, "config", None)
+        if lean:
+            from gisnet_jax.lean import LeanScene, lean_unsupported
+
+            if lean_unsupported(cfg) is None:
+                self.lean = LeanScene(cfg, self.variables, graph_ahead_ft)
 
     # -- validation ---------------------------------------------------------------------
     @staticmethod
@@ -257,10 +267,21 @@ class Predictor:
         """One scene: hist [16, 2], nbr_hist [k, 16, 2], nbr_cell [k] -> [25, 2] in `units`
         (with `return_distribution`, `predict`'s dict for this one scene; with `all_agents`,
         {"target": [25, 2], "neighbours": [k, 25, 2]}; `road` [3, 2]; for a driving policy
-        nbr_fut [k, 25, 2], dims [2], nbr_dims [k, 2], markings [10]: see `predict`)."""
+        nbr_fut [k, 25, 2], dims [2], nbr_dims [k, 2], markings [10]: see `predict`).
+
+        A plain call (a future in `units`) of a model that has one takes the lean path
+        (`gisnet_jax.lean`): the same prediction and the same checks, in a fraction of the time;
+        input that it finds wrong goes through `predict`, which says what is wrong."""
         hist = np.asarray(hist)
         if hist.shape != (T_HIST, 2):
             raise PredictorInputError(f"hist: shape {hist.shape}, expected [{T_HIST}, 2]")
+        plain = not (return_distribution or all_agents) and all(
+            a is None for a in (road, nbr_fut, dims, nbr_dims, markings))
+        if plain and units in UNITS and self.lean is not None:
+            out = self.lean(hist, None if nbr_hist is None else np.asarray(nbr_hist),
+                            None if nbr_cell is None else np.asarray(nbr_cell), UNITS[units], check)
+            if out is not None:
+                return out / np.float32(UNITS[units])
         out = self.predict(hist[None], nbr_hist, nbr_cell, None, units=units, check=check,
                            return_distribution=return_distribution, all_agents=all_agents,
                            road=None if road is None else np.asarray(road)[None], nbr_fut=nbr_fut,
@@ -368,6 +389,52 @@ MIN_SIDE_LANE_FT = 5.0  # centres closer than about a car's width to the side ..
 MIN_GAP_FT = 15.0  # ... and about a car's length along the road: two cars in one place
 
 
+# the masks of `frame_terms` that are checks: of the targets, and of the neighbours
+TARGET_CHECKS = ("off_origin", "too_fast", "swapped", "backwards")
+NEIGHBOUR_CHECKS = ("off_ahead", "far", "off_row", "off_lane", "overlap", "narrow_sides")
+
+
+def frame_terms(xp, hist, nbr_hist, nbr_cell, nbr_valid=None, graph_ahead_ft: float | None = None) -> dict:
+    """The quantities and masks that `frame_problems` reports on, computed with `xp` (numpy,
+    or jax.numpy inside the lean one-scene program, so that both check the same conditions).
+    `nbr_valid` [N]: the neighbour rows in use (None: all). Each mask of TARGET_CHECKS and
+    NEIGHBOUR_CHECKS is True where that check fires."""
+    t = {"end": xp.abs(hist[:, -1]).max(-1)}
+    d = hist[:, 1:] - hist[:, :-1]
+    t["speed"] = xp.sqrt((d * d).sum(-1)).max(-1) / DT_S
+    t["dx"], t["dy"] = -hist[:, 0, 0], -hist[:, 0, 1]  # displacement over the 3 s of history
+    t["off_origin"] = t["end"] > 1e-3
+    t["too_fast"] = t["speed"] > MAX_SPEED_FT_S
+    t["swapped"] = (xp.abs(t["dx"]) > MAX_LATERAL_FT_3S) & (xp.abs(t["dx"]) > xp.abs(t["dy"]))
+    t["backwards"] = t["dy"] < -15.0
+    if nbr_hist.shape[0] == 0:
+        return t
+    valid = xp.ones(nbr_cell.shape, bool) if nbr_valid is None else nbr_valid
+    x, y = nbr_hist[:, -1, 0], nbr_hist[:, -1, 1]
+    col, row = nbr_cell // 13, nbr_cell % 13
+    beyond = nbr_cell == AHEAD_CELL
+    reach = REACH_FT if graph_ahead_ft is None else graph_ahead_ft
+    t.update(x=x, y=y, col=col, row=row)
+    t["off_ahead"] = valid & beyond & ((y < REACH_FT - 1.0) | (y >= reach + 1.0))
+    t["far"] = valid & ~beyond & (xp.abs(y) >= 90.0 + 1.0)
+    t["off_row"] = valid & ~t["far"] & ~beyond & (xp.abs(y - (row * 15.0 - 90.0)) > 7.5 + 1.0)
+    # the side, and the lane: a cell's lane lies within a lane width (12 ft) of where the
+    # target's lane offset puts it (own lane |x| < 12 ft, side lanes 0 < |x| < 24 ft)
+    wrong_side = ((col == 0) & (x > 2.0)) | ((col == 2) & (x < -2.0))
+    too_far = ~beyond & (((col == 1) & (xp.abs(x) >= LANE_FT)) | ((col != 1) & (xp.abs(x) >= 2 * LANE_FT)))
+    t["off_lane"] = valid & (wrong_side | too_far)
+    # Metres read as feet shrink every offset 3.3 times. Real data hold side-lane vehicles
+    # a few feet to the side only when they are far enough ahead or behind to pass.
+    side = valid & ((col == 0) | (col == 2))
+    t["overlap"] = side & (xp.abs(x) < MIN_SIDE_LANE_FT) & (xp.abs(y) < MIN_GAP_FT)
+    n_side = side.sum()
+    ordered = xp.sort(xp.where(side, xp.abs(x), xp.inf))
+    mid = lambda i: ordered[xp.clip(i, 0, ordered.shape[0] - 1)]
+    t["side_median"] = (mid((n_side - 1) // 2) + mid(n_side // 2)) / 2
+    t["narrow_sides"] = ~t["overlap"].any() & (n_side >= 3) & (t["side_median"] < 7.0)
+    return t
+
+
 def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene, graph_ahead_ft: float | None = None) -> list[str]:
     """What looks wrong with inputs in feet (vectorised over scenes and neighbours).
 
@@ -380,67 +447,51 @@ def frame_problems(hist, nbr_hist, nbr_cell, nbr_scene, graph_ahead_ft: float | 
     US-101 slice; every grid neighbour of both (47,284 own-lane ones on the slice, 280,695 on
     the synthetic default) lies within those lane bounds (measured 2026-12-21).
     Vehicles ahead of the grid (cell AHEAD_CELL) must lie from 90 up to `graph_ahead_ft` ahead.
+    The conditions are `frame_terms`'.
     """
+    t = frame_terms(np, hist, nbr_hist, nbr_cell, graph_ahead_ft=graph_ahead_ft)
     out = []
     scenes = lambda m: ", ".join(map(str, np.flatnonzero(m)[:5]))
-    end = np.abs(hist[:, -1]).max(-1)
-    if np.any(end > 1e-3):
-        out.append(f"hist of scene(s) {scenes(end > 1e-3)}: the last point must be (0, 0), the target's position "
-                   "at t")
-    step = np.linalg.norm(np.diff(hist, axis=1), axis=-1).max(-1) / DT_S
-    if np.any(step > MAX_SPEED_FT_S):
-        out.append(f"hist of scene(s) {scenes(step > MAX_SPEED_FT_S)}: a speed of {step.max():.0f} ft/s "
+    first = lambda m: np.flatnonzero(m)[0]
+    if np.any(t["off_origin"]):
+        out.append(f"hist of scene(s) {scenes(t['off_origin'])}: the last point must be (0, 0), the target's "
+                   "position at t")
+    if np.any(t["too_fast"]):
+        out.append(f"hist of scene(s) {scenes(t['too_fast'])}: a speed of {t['speed'].max():.0f} ft/s "
                    f"(over {MAX_SPEED_FT_S:.0f} ft/s)")
-    dx, dy = -hist[:, 0, 0], -hist[:, 0, 1]  # displacement over the 3 s of history
-    swapped = (np.abs(dx) > MAX_LATERAL_FT_3S) & (np.abs(dx) > np.abs(dy))
-    if np.any(swapped):
-        out.append(f"hist of scene(s) {scenes(swapped)}: {np.abs(dx).max():.0f} ft sideways in 3 s, more than a lane "
-                   "change; are x (lateral) and y (along the road) swapped?")
-    backwards = dy < -15.0
-    if np.any(backwards):
-        out.append(f"hist of scene(s) {scenes(backwards)}: the target drives backwards ({dy.min():.0f} ft in 3 s); "
-                   "is time reversed? The oldest point comes first")
-    if len(nbr_hist):
-        x, y = nbr_hist[:, -1, 0], nbr_hist[:, -1, 1]
-        col, row = nbr_cell // 13, nbr_cell % 13
-        beyond = nbr_cell == AHEAD_CELL
-        if np.any(beyond):
-            reach = REACH_FT if graph_ahead_ft is None else graph_ahead_ft
-            off = beyond & ((y < REACH_FT - 1.0) | (y >= reach + 1.0))
-            if np.any(off):
-                i = np.flatnonzero(off)[0]
-                out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {AHEAD_CELL} holds vehicles "
-                           f"from {REACH_FT:g} up to {reach:g} ft ahead")
-        far = ~beyond & (np.abs(y) >= 90.0 + 1.0)
-        if np.any(far):
-            out.append(f"nbr_hist: neighbour(s) {scenes(far)} lie {np.abs(y[far]).max():.0f} ft ahead or behind at t; "
-                       "grid neighbours are within 90 ft")
-        off_row = ~far & ~beyond & (np.abs(y - (row * 15.0 - 90.0)) > 7.5 + 1.0)
-        if np.any(off_row):
-            i = np.flatnonzero(off_row)[0]
-            out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {nbr_cell[i]} is row "
-                       f"{row[i]} ({row[i] * 15 - 90} ft ± 7.5)")
-        # the side, and the lane: a cell's lane lies within a lane width (12 ft) of where the
-        # target's lane offset puts it (own lane |x| < 12 ft, side lanes 0 < |x| < 24 ft)
-        lane_name = np.array(["left", "own", "right"])
-        wrong_side = ((col == 0) & (x > 2.0)) | ((col == 2) & (x < -2.0))
-        too_far = ~beyond & (((col == 1) & (np.abs(x) >= LANE_FT)) | ((col != 1) & (np.abs(x) >= 2 * LANE_FT)))
-        if np.any(wrong_side | too_far):
-            i = np.flatnonzero(wrong_side | too_far)[0]
-            out.append(f"nbr_cell: neighbour {i} is {x[i]:.1f} ft to the side at t but its cell {nbr_cell[i]} is in "
-                       f"the {lane_name[col[i]]} lane (x grows to the right; lanes are about {LANE_FT:g} ft wide; "
-                       "cell = 13 * lane + row, lane 0 left, 1 own, 2 right)")
-        # Metres read as feet shrink every offset 3.3 times. Real data hold side-lane vehicles
-        # a few feet to the side only when they are far enough ahead or behind to pass.
-        side = (col == 0) | (col == 2)
-        overlap = side & (np.abs(x) < MIN_SIDE_LANE_FT) & (np.abs(y) < MIN_GAP_FT)
-        if np.any(overlap):
-            i = np.flatnonzero(overlap)[0]
-            out.append(f"nbr_hist: side-lane neighbour {i} is {abs(x[i]):.1f} ft to the side and {abs(y[i]):.1f} ft "
-                       "ahead or behind at t, overlapping the target: metres given as feet? (units='m' takes metres)")
-        elif side.sum() >= 3 and np.median(np.abs(x[side])) < 7.0:
-            out.append(f"nbr_hist: side-lane neighbours lie {np.median(np.abs(x[side])):.1f} ft to the side (median), "
-                       "where lanes are about 12 ft wide: metres given as feet? (units='m' takes metres)")
+    if np.any(t["swapped"]):
+        out.append(f"hist of scene(s) {scenes(t['swapped'])}: {np.abs(t['dx']).max():.0f} ft sideways in 3 s, more "
+                   "than a lane change; are x (lateral) and y (along the road) swapped?")
+    if np.any(t["backwards"]):
+        out.append(f"hist of scene(s) {scenes(t['backwards'])}: the target drives backwards ({t['dy'].min():.0f} ft "
+                   "in 3 s); is time reversed? The oldest point comes first")
+    if not len(nbr_hist):
+        return out
+    x, y, col, row = t["x"], t["y"], t["col"], t["row"]
+    if np.any(t["off_ahead"]):
+        i = first(t["off_ahead"])
+        reach = REACH_FT if graph_ahead_ft is None else graph_ahead_ft
+        out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {AHEAD_CELL} holds vehicles "
+                   f"from {REACH_FT:g} up to {reach:g} ft ahead")
+    if np.any(t["far"]):
+        out.append(f"nbr_hist: neighbour(s) {scenes(t['far'])} lie {np.abs(y[t['far']]).max():.0f} ft ahead or "
+                   "behind at t; grid neighbours are within 90 ft")
+    if np.any(t["off_row"]):
+        i = first(t["off_row"])
+        out.append(f"nbr_cell: neighbour {i} is {y[i]:.0f} ft ahead at t but its cell {nbr_cell[i]} is row "
+                   f"{row[i]} ({row[i] * 15 - 90} ft ± 7.5)")
+    if np.any(t["off_lane"]):
+        i = first(t["off_lane"])
+        out.append(f"nbr_cell: neighbour {i} is {x[i]:.1f} ft to the side at t but its cell {nbr_cell[i]} is in "
+                   f"the {('left', 'own', 'right')[col[i]]} lane (x grows to the right; lanes are about "
+                   f"{LANE_FT:g} ft wide; cell = 13 * lane + row, lane 0 left, 1 own, 2 right)")
+    if np.any(t["overlap"]):
+        i = first(t["overlap"])
+        out.append(f"nbr_hist: side-lane neighbour {i} is {abs(x[i]):.1f} ft to the side and {abs(y[i]):.1f} ft "
+                   "ahead or behind at t, overlapping the target: metres given as feet? (units='m' takes metres)")
+    elif t["narrow_sides"]:
+        out.append(f"nbr_hist: side-lane neighbours lie {t['side_median']:.1f} ft to the side (median), where lanes "
+                   "are about 12 ft wide: metres given as feet? (units='m' takes metres)")
     return out
 
 
