@@ -9,14 +9,17 @@ import sys
 
 from gisnet_jax import interrupts
 from gisnet_jax.errors import GisnetError
+from gisnet_jax.memory import keep_freed_memory
 
 __all__ = ["run_cli", "add_config_flags", "config_from_args", "given_fields", "full_help", "on_off"]
 
 
 def run_cli(main, argv=None) -> int:
     """Runs `main(argv)`; library errors print one line and exit 2, Ctrl-C exits 130 with
-    what it saved and the command that resumes."""
+    what it saved and the command that resumes. Freed memory stays in the process
+    (`gisnet_jax.memory`)."""
     interrupts.install()
+    keep_freed_memory()
     try:
         main(argv)
     except GisnetError as e:

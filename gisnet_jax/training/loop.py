@@ -33,6 +33,7 @@ from gisnet_jax.evaluate import FT_TO_M, evaluate_split, make_eval_step, nll_ft_
 from gisnet_jax import interrupts
 from gisnet_jax.interrupts import Interrupted, raise_if_interrupted
 from gisnet_jax.io import append_jsonl, write_atomic_text, write_json
+from gisnet_jax.memory import keep_freed_memory
 from gisnet_jax.config import Config
 from gisnet_jax.models.factory import create_model
 from gisnet_jax.training.checkpoints import CheckpointStore, has_checkpoint, latest_saved_step
@@ -81,8 +82,10 @@ def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress:
     `gisnet_jax.training.sharding`); validation and test scoring run on one device.
 
     A Ctrl-C (SIGINT) while it trains finishes the step, saves it and raises `Interrupted`
-    with that step; one before the first checkpoint removes the workdir it made.
+    with that step; one before the first checkpoint removes the workdir it made. Freed memory
+    stays in the process from here on (`gisnet_jax.memory`).
     """
+    keep_freed_memory()
     workdir = Path(workdir)
     existed = workdir.exists()
     try:
