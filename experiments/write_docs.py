@@ -292,7 +292,8 @@ def main(argv=None):
         if not Path(a.bench).exists():
             raise GisnetError(f"--bench {a.bench}: no such file (python -m experiments.bench writes bench.json)")
         BENCH.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(a.bench, BENCH)
+        if Path(a.bench).resolve() != BENCH.resolve():  # already in place: nothing to copy
+            shutil.copyfile(a.bench, BENCH)
     for item in a.sweep:
         name, _, folder = item.partition("=")
         src = Path(folder) / "ablation.json"

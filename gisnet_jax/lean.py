@@ -107,7 +107,7 @@ def _cell(z, c):
 
 def _encode(params, inp):
     """An encoder's final states [V, H] from its inputs [T, V, F]: every step's input gates
-    in one product, then per step one matmul and the fused cell."""
+    in one product, then per step one matmul and the two fused loops of `_cell`."""
     we, be, wx, bx, wh = params
     gx = _leaky(inp @ we + be) @ wx + bx
     h = c = jnp.zeros((inp.shape[1], wh.shape[0]), inp.dtype)
