@@ -1,6 +1,7 @@
 """Times the test suite's two tiers and writes the figures that README states.
 
     python -m experiments.time_tests --json results/tests.json   # the full suite, then -m "not slow"
+    python -m experiments.time_tests --json results/tests.json --tiers not_slow   # that tier again
     python -m experiments.write_docs                               # puts them in README
 
 Each tier runs as README says (`python -m pytest -n 2`, and with `-m "not slow"`), in a child
@@ -57,11 +58,21 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=2, help="pytest-xdist workers, as README's command (default 2)")
     p.add_argument("--logs", metavar="DIR", help="keep each tier's pytest output, with its 20 slowest tests, in "
                                                 "DIR/<tier>.log")
+    p.add_argument("--tiers", nargs="+", choices=list(TIERS), default=list(TIERS),
+                   help="time only these tiers; --json keeps the others' figures from the file it finds (default: "
+                        "both)")
     a = p.parse_args(argv)
     out = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
+    kept = [t for t in TIERS if t not in a.tiers]
+    if kept:
+        old = json.loads(Path(a.json).read_text()) if Path(a.json).exists() else {}
+        if any(t not in old for t in kept) or old.get("machine") != out["machine"]:
+            raise GisnetError(f"--tiers {' '.join(a.tiers)}: {a.json} holds no figures of {', '.join(kept)} from this "
+                              "machine to keep; time every tier")
+        out.update({t: old[t] for t in kept}, date=old["date"])
     if a.logs:
         Path(a.logs).mkdir(parents=True, exist_ok=True)
-    for name in TIERS:
+    for name in a.tiers:
         print(f"tier {name}: running", flush=True)
         out[name] = run_tier(name, a.workers, Path(a.logs) / f"{name}.log" if a.logs else None)
         print(f"tier {name}: {out[name]['passed']} passed, {out[name]['skipped']} skipped in "

@@ -45,6 +45,7 @@ def assert_lean_is_general(pred, cases, **kw):
     assert pred.lean.programs  # the lean path ran
 
 
+@pytest.mark.slow  # the not-slow tier holds it to predict() on the benchmark's scene: test_it_refuses_exactly_...
 def test_the_default_model_predicts_as_predict_does(prepared):
     pred = predictor(prepared)
     hist, nbr, cell, _ = plausible_scenes(1, 12)  # the benchmark's: 12 neighbours
