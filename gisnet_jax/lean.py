@@ -32,6 +32,8 @@ import numpy as np
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, T_FUT, T_HIST
 from gisnet_jax.models.cv import ConstantVelocityKF
+from gisnet_jax.models.encoder import leaky_relu
+from gisnet_jax.models.gisnet import CV_OUTPUTS, decoder_future, encoder_input
 
 __all__ = ["LeanScene", "lean_unsupported"]
 
@@ -91,10 +93,6 @@ def _fold(cfg, variables) -> dict:
     return c
 
 
-def _leaky(x):
-    return jnp.where(x >= 0, x, 0.1 * x)
-
-
 def _cell(z, c):
     """The LSTM cell of `gisnet_jax.models.lstm` (gates i, f, g, o; sigmoid(x) = (1 +
     tanh(x / 2)) / 2), written so that XLA fuses each step into two loops, the new cell and
@@ -109,7 +107,7 @@ def _encode(params, inp):
     """An encoder's final states [V, H] from its inputs [T, V, F]: every step's input gates
     in one product, then per step one matmul and the two fused loops of `_cell`."""
     we, be, wx, bx, wh = params
-    gx = _leaky(inp @ we + be) @ wx + bx
+    gx = leaky_relu(inp @ we + be) @ wx + bx
     h = c = jnp.zeros((inp.shape[1], wh.shape[0]), inp.dtype)
     for t in range(inp.shape[0]):
         c, h = _cell(gx[t] if t == 0 else gx[t] + h @ wh, c)
@@ -126,15 +124,15 @@ def _social(params, norm: str, enc, in_grid, cell):
     (k1, b1), (k2, b2) = params
     x = windows(grid, 3) @ k1.reshape(-1, k1.shape[-1])  # [11, 64]
     if norm == "sum":
-        x = _leaky(x + b1)
-        x = _leaky(windows(x, 3) @ k2.reshape(-1, k2.shape[-1]) + b2)  # [9, 16]
+        x = leaky_relu(x + b1)
+        x = leaky_relu(windows(x, 3) @ k2.reshape(-1, k2.shape[-1]) + b2)  # [9, 16]
     else:  # partial convolutions: each window's sum over its occupied cells (valid rows)
         count = windows(occupied, 3).sum(-1, keepdims=True)
         valid = (count > 0).astype(x.dtype)
-        x = _leaky(x / jnp.maximum(count, 1.0) + b1) * valid
+        x = leaky_relu(x / jnp.maximum(count, 1.0) + b1) * valid
         count = windows(valid, 3).sum(-1, keepdims=True)
         x = windows(x, 3) @ k2.reshape(-1, k2.shape[-1]) / jnp.maximum(count, 1.0) + b2
-        x = _leaky(x) * (count > 0).astype(x.dtype)
+        x = leaky_relu(x) * (count > 0).astype(x.dtype)
     pad = jnp.full((1, x.shape[1]), -jnp.inf, x.dtype)  # windows (pad, 0), (1, 2), ..., (7, 8)
     x = jnp.concatenate([pad, x]).reshape(-1, 2, x.shape[1]).max(1)  # [5, 16]
     return x.reshape(1, -1)
@@ -180,33 +178,27 @@ def _program(cfg, c, graph_ahead_ft, packed):
     in_frame = ~jnp.stack([t[k].any() for k in TARGET_CHECKS + (NEIGHBOUR_CHECKS if nbr.shape[0] else ())]).any()
 
     scale = jnp.asarray(cfg.pos_scale_ft, packed.dtype)
-    x, xn = hist / scale, nbr / scale
-    step = lambda a: jnp.concatenate([jnp.zeros_like(a[..., :1, :]), a[..., 1:, :] - a[..., :-1, :]], -2) * 10.0
-    d, dn = step(x), step(xn)
-    if cfg.enc_input == "position_relative_velocity":
-        dn = dn - d[None]
-    elif cfg.enc_input == "position_target_velocity":
-        dn = jnp.zeros_like(dn)
-    with_d = cfg.enc_input != "position"
-    inp_t = (jnp.concatenate([x, d], -1) if with_d else x)[:, None]  # [T, 1, F]
-    inp_n = jnp.swapaxes(jnp.concatenate([xn, dn], -1) if with_d else xn, 0, 1)  # [T, N, F]
+    # the model's own encoder input of the target and its neighbours, time-major: [T, 1 + N, F]
+    inp = jnp.swapaxes(encoder_input(jnp.concatenate([hist[None], nbr]), scale, cfg.enc_input,
+                                     jnp.zeros(nbr.shape[0], jnp.int32)), 0, 1)
+    inp_t, inp_n = inp[:, :1], inp[:, 1:]
     m = valid[:, None].astype(packed.dtype)
     if not cfg.needs_neighbours:
         target = gcn_target = _encode(c["encoder"], inp_t)
     elif cfg.nbr_encoder == "shared":
-        enc = _encode(c["encoder"], jnp.concatenate([inp_t, inp_n], 1))
+        enc = _encode(c["encoder"], inp)
         target = gcn_target = enc[:1]
         nbrs = enc[1:]
     else:
         target = gcn_target = _encode(c["encoder"], inp_t)
         if cfg.gcn_target_encoder == "neighbour":
-            enc = _encode(c["nbr_encoder"], jnp.concatenate([inp_t, inp_n], 1))
+            enc = _encode(c["nbr_encoder"], inp)
             gcn_target, nbrs = enc[:1], enc[1:]
         else:
             nbrs = _encode(c["nbr_encoder"], inp_n)
     feats = []
     if cfg.use_traj:
-        feats.append(_leaky(target @ c["x_traj"][0] + c["x_traj"][1]))
+        feats.append(leaky_relu(target @ c["x_traj"][0] + c["x_traj"][1]))
     if cfg.social == "conv":
         feats.append(_social(c["social"], cfg.social_norm, nbrs, in_grid, jnp.minimum(cell, N_CELLS - 1)))
     if cfg.use_info:
@@ -215,7 +207,7 @@ def _program(cfg, c, graph_ahead_ft, packed):
     if "fuse" in c:
         z = z @ c["fuse"][0] + c["fuse"][1]
     if cfg.fuse_dim:
-        z = _leaky(z)
+        z = leaky_relu(z)
     wi, bi, wh, wo, bo = c["decoder"]
     ge = z @ wi + bi
     h = cc = jnp.zeros((1, wh.shape[0]), z.dtype)
@@ -224,14 +216,8 @@ def _program(cfg, c, graph_ahead_ft, packed):
         cc, h = _cell(ge if i == 0 else ge + h @ wh, cc)
         hs.append(h)
     raw = jnp.concatenate(hs) @ wo + bo  # [25, 2]
-    if cfg.output == "position":
-        out = raw * scale
-    elif cfg.output == "cv_acceleration":
-        out = jnp.cumsum(jnp.cumsum(raw * (scale / 100.0), 0), 0)
-    else:
-        out = jnp.cumsum(raw * (scale / 10.0), 0)
-    if cfg.output in ("cv_residual", "cv_acceleration"):
-        out = out + c["cv"].T @ hist
+    cv = (c["cv"].T @ hist)[None] if cfg.output in CV_OUTPUTS else None
+    out = decoder_future(raw[None], cv, scale, cfg)[0]
     return jnp.concatenate([out.reshape(-1), jnp.stack([formed, in_frame]).astype(out.dtype)])
 
 
