@@ -22,7 +22,8 @@ Measures, on this machine:
                              embedded default, wall time end to end (data already prepared)
   prepare_combined_*         the same for the same traffic as one combined portal CSV with
                              other sites' rows (about 1.5 GB; --prepare-format)
-  peak_rss_mb                peak memory of this process
+  peak_rss_mb                the largest peak memory of the timing processes
+Each figure is timed in a fresh child process that runs only it, as a user's run would.
 With --torch-python it also runs the PyTorch reference in that interpreter, under the same
 conditions, both eager and under torch.compile (--no-torch-compile: eager only), and reports
 the ratios to each (speedup_vs_torch, speedup_vs_torch_compile).
@@ -32,7 +33,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from gisnet_jax.cli import run_cli
+from gisnet_jax.errors import GisnetError
 from gisnet_jax.io import write_atomic_text
 
 REFERENCE = Path(__file__).resolve().parents[1].parent / "shared" / "bench" / "torch_reference.py"
@@ -252,6 +253,26 @@ def bench_default_run(model: str) -> dict:
     return {"seconds": round(seconds, 1), "test_rmse_m": res["rmse_m"], "train_steps": res["train_steps"]}
 
 
+def in_child(devices: int, fn: str, *args):
+    """`fn(*args)` of this module in a fresh child process with `devices` CPU devices, and the
+    child's peak memory in MB: each figure is that of a process which runs only it, as a
+    user's run does (figures measured late in one process that had trained other models came
+    out up to 1.7x slower; docs/history.md, 2026-12-22)."""
+    code = ("import json,resource,sys,jax;"
+            f"jax.config.update('jax_num_cpu_devices',{devices});"
+            "from gisnet_jax.memory import keep_freed_memory;keep_freed_memory();"
+            "import experiments.bench as b;"
+            f"r=b.{fn}(*json.loads(sys.argv[1]));"
+            "print(json.dumps([r,resource.getrusage(resource.RUSAGE_SELF).ru_maxrss/1024]))")
+    r = subprocess.run([sys.executable, "-c", code, json.dumps(args)], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    if r.returncode != 0:
+        raise GisnetError(f"the benchmark's {fn}{tuple(args)} failed in its child process (exit status "
+                          f"{r.returncode}):\n{r.stderr.strip()}")
+    result, peak_mb = json.loads(r.stdout.strip().splitlines()[-1])
+    return result, peak_mb
+
+
 def run_reference(a, compile: bool = False) -> dict | None:
     """The PyTorch reference's figures (eager, or torch.compile'd), or None (with one line saying
     why) when it cannot run; the figures measured here are written either way."""
@@ -312,29 +333,34 @@ def main(argv=None):
     a = p.parse_args(argv)
     import jax
 
-    jax.config.update("jax_num_cpu_devices", max(a.devices, 1))  # before anything starts the backend
-
     out = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.machine()}, {os.cpu_count()} cores",
            "jax": jax.__version__, "backend": jax.default_backend(), "model": a.model, "batch": a.batch,
            "nbrs_per_scene": a.nbrs,
            "command": " ".join(["python -m experiments.bench", *(sys.argv[1:] if argv is None else argv)])}
-    sps, compile_s = bench_train(a.model, a.batch, a.nbrs, a.steps)
+    peaks = []
+
+    def child(devices, fn, *args):
+        result, peak_mb = in_child(devices, fn, *args)
+        peaks.append(peak_mb)
+        return result
+
+    sps, compile_s = child(1, "bench_train", a.model, a.batch, a.nbrs, a.steps)
     out["train_samples_per_s"], out["train_first_step_s"] = round(sps, 1), round(compile_s, 2)
     print(f"train: {out['train_samples_per_s']} samples/s (first step, with its compile: {compile_s:.1f} s)",
           flush=True)
     out["train_samples_per_s_models"] = {a.model: out["train_samples_per_s"]}
     for other in (m for m in a.also_train if m != a.model):
-        out["train_samples_per_s_models"][other] = round(bench_train(other, a.batch, a.nbrs, a.steps)[0], 1)
+        out["train_samples_per_s_models"][other] = round(child(1, "bench_train", other, a.batch, a.nbrs, a.steps)[0], 1)
         print(f"train {other}: {out['train_samples_per_s_models'][other]} samples/s", flush=True)
-    out["sim_vehicle_s_per_s"] = round(bench_replay(1024, a.nbrs))
+    out["sim_vehicle_s_per_s"] = round(child(1, "bench_replay", 1024, a.nbrs))
     print(f"replay simulator: {out['sim_vehicle_s_per_s']:,} simulated vehicle-seconds per second (gail_gru driving "
           f"1,024 scenes, {a.nbrs} replayed neighbours each)", flush=True)
     out["train_samples_per_s_devices"] = {"1": out["train_samples_per_s"]}
     if a.devices > 1:
-        sps_n = bench_train_devices(a.model, a.batch, a.nbrs, a.steps, a.devices)
+        sps_n = child(a.devices, "bench_train_devices", a.model, a.batch, a.nbrs, a.steps, a.devices)
         out["train_samples_per_s_devices"][str(a.devices)] = round(sps_n, 1)
         print(f"train on {a.devices} CPU devices: {sps_n:.1f} samples/s", flush=True)
-    out.update(bench_infer(a.model, a.nbrs))
+    out.update(child(1, "bench_infer", a.model, a.nbrs))
     print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
           f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)
     for fmt in (("raw", "combined") if a.prepare_format == "both" else (a.prepare_format,)) if a.prepare_files else ():
@@ -347,7 +373,7 @@ def main(argv=None):
         r = out["default_run"][m]
         print(f"train_ngsim --model {m}: {r['seconds'] / 60:.1f} min end to end, test RMSE "
               f"{' '.join(f'{x:.2f}' for x in r['test_rmse_m'])} m", flush=True)
-    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    out["peak_rss_mb"] = round(max(peaks))
     if not a.torch_python:
         print("reference skipped: no --torch-python given (the python of a venv with torch runs "
               f"{REFERENCE.name} beside these figures)")
