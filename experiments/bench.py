@@ -26,7 +26,9 @@ Measures, on this machine:
 Each figure is timed in a fresh child process that runs only it, as a user's run would.
 With --torch-python it also runs the PyTorch reference in that interpreter, under the same
 conditions, both eager and under torch.compile (--no-torch-compile: eager only), and reports
-the ratios to each (speedup_vs_torch, speedup_vs_torch_compile).
+the ratios to each (speedup_vs_torch, speedup_vs_torch_compile); and, for --compare-train's
+models (cs_lstm), their training on 1 and --devices devices against the reference's same model
+(train_vs_torch).
 """
 
 import argparse
@@ -273,15 +275,16 @@ def in_child(devices: int, fn: str, *args):
     return result, peak_mb
 
 
-def run_reference(a, compile: bool = False) -> dict | None:
+def run_reference(a, compile: bool = False, model: str | None = None) -> dict | None:
     """The PyTorch reference's figures (eager, or torch.compile'd), or None (with one line saying
     why) when it cannot run; the figures measured here are written either way."""
     if not REFERENCE.exists():
         print(f"reference skipped: {REFERENCE} is not there (it lives beside the project, in shared/bench)")
         return None
-    which = "reference (compiled)" if compile else "reference"
+    model = model or a.model
+    which = f"reference{'' if model == a.model else ' ' + model}{' (compiled)' if compile else ''}"
     try:
-        r = subprocess.run([a.torch_python, str(REFERENCE), "--model", a.model, "--batch", str(a.batch),
+        r = subprocess.run([a.torch_python, str(REFERENCE), "--model", model, "--batch", str(a.batch),
                             "--nbrs", str(a.nbrs), "--steps", str(a.steps), *(["--compile"] if compile else [])],
                            capture_output=True, text=True, timeout=1800)
     except (OSError, subprocess.TimeoutExpired) as e:
@@ -325,6 +328,9 @@ def main(argv=None):
                         "portal CSV with other sites' rows (about 1.5 GB), or both (default)")
     p.add_argument("--default-runs", nargs="*", default=[], choices=["gisnet", "cs_lstm", "mats", "bc_gru", "gail_gru"],
                    help="also time the embedded default run of these models end to end (minutes each; default none)")
+    p.add_argument("--compare-train", nargs="*", default=["cs_lstm"], choices=["gisnet", "cs_lstm"],
+                   help="with --torch-python, also time these models' training on 1 and --devices devices against "
+                        "the reference's same model (default cs_lstm; the reference has gisnet and cs_lstm)")
     p.add_argument("--torch-python", help="python of a venv with torch, to run the PyTorch reference side by side")
     p.add_argument("--no-torch-compile", action="store_true", help="run the reference eager only, not also under "
                                                                    "torch.compile")
@@ -383,6 +389,21 @@ def main(argv=None):
             suffix = "_compile" if compiled else ""
             out[f"torch_reference{suffix}"] = ref
             out[f"speedup_vs_torch{suffix}"] = speedups(out, ref, a.devices)
+    for m in (m for m in a.compare_train if m != a.model) if a.torch_python else ():
+        c = {"train_samples_per_s_devices": {"1": round(child(1, "bench_train", m, a.batch, a.nbrs, a.steps)[0], 1)}}
+        if a.devices > 1:
+            c["train_samples_per_s_devices"][str(a.devices)] = round(
+                child(a.devices, "bench_train_devices", m, a.batch, a.nbrs, a.steps, a.devices), 1)
+        print(f"train {m} on 1 / {a.devices} devices: {' / '.join(map(str, c['train_samples_per_s_devices'].values()))} "
+              "samples/s", flush=True)
+        for compiled in (False,) if a.no_torch_compile else (False, True):
+            ref = run_reference(a, compile=compiled, model=m)
+            if ref is not None:
+                suffix = "_compile" if compiled else ""
+                c[f"torch{suffix}_train_samples_per_s"] = ref["train_samples_per_s"]
+                c[f"speedup_vs_torch{suffix}"] = {n: round(v / ref["train_samples_per_s"], 2)
+                                                  for n, v in c["train_samples_per_s_devices"].items()}
+        out.setdefault("train_vs_torch", {})[m] = c
     print(json.dumps(out, indent=2))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     write_atomic_text(Path(a.json), json.dumps(out, indent=2) + "\n")

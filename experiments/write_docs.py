@@ -236,6 +236,13 @@ def bench_table(b: dict) -> str:
         if ratios:  # one row per reference: each figure here over the reference's (>1: faster here)
             lines.append(f"| against the PyTorch {what} reference: {' / '.join(label(k) for k in ratios)} | "
                          + " / ".join(f"×{v}" for v in ratios.values()) + " |")
+    for m, c in b.get("train_vs_torch", {}).items():  # another model's training against the reference's same model
+        devices = c["train_samples_per_s_devices"]
+        against = "; ".join(f"{' / '.join(f'×{v}' for v in c[key].values())} {what}"
+                            for key, what in (("speedup_vs_torch", "eager"), ("speedup_vs_torch_compile", "torch.compile'd"))
+                            if key in c)
+        lines.append(f"| training, {m}, on {' / '.join(devices)} device(s), against the PyTorch reference's {m} | "
+                     + " / ".join(f"{v:,.0f}" for v in devices.values()) + f" samples/s ({against}) |")
     return "\n".join(lines) + "\n"
 
 

@@ -7,6 +7,8 @@ over samples, not a mean of per-sample roots.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,6 +103,7 @@ def context_groups(batch) -> jax.Array:
     return groups & batch.sample_mask[:, None]
 
 
+@functools.lru_cache(maxsize=16)  # equal models share one step: the test split reuses validation's compiled one
 def make_eval_step(model):
     """eval_step(variables, batch) -> (pred, sums): per-step squared error and count, summed
     minimum average and final displacement errors over the modes; for a Gaussian head also

@@ -33,6 +33,18 @@ def test_synthetic_is_deterministic_and_ngsim_like(sim):
     assert 80 < per_frame < 200  # US-101 holds about 140 vehicles in its study area
 
 
+def test_write_raw_writes_what_pandas_writes(sim, tmp_path):
+    """The row-format writer gives pandas' to_csv text byte for byte, and a missing value is
+    an empty field, as pandas writes it."""
+    from gisnet_jax.data.synthetic import write_raw
+
+    part = sim.iloc[:2000].copy()
+    part.loc[part.index[3], "Local_X"] = -0.0005  # rounds to -0.001 or -0.000: as %.3f does
+    for df in (part, part.assign(v_Acc=part["v_Acc"].where(part.index != part.index[7]))):
+        want = df.to_csv(sep=" ", header=False, index=False, float_format="%.3f", lineterminator="\n")
+        assert write_raw(df, tmp_path / "t.txt").read_text() == want
+
+
 def test_leader_braking_precedes_follower(sim):
     """Cross-correlation of leader and follower accelerations peaks at a positive lag."""
     acc = sim.set_index(["Vehicle_ID", "Frame_ID"])["v_Acc"]

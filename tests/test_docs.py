@@ -29,7 +29,9 @@ def test_the_benchmark_block_shows_bench_json_as_it_is():
          "infer_samples_per_s_b1024": 40000.0, "prepare_seconds": 30.5, "prepare_input_gb": 0.9,
          "prepare_rows": 8003078, "prepare_peak_rss_mb": 1800, "command": "python -m experiments.bench",
          "speedup_vs_torch": {"train_samples_per_s": 2.1, "train_samples_per_s_2_devices": 2.5},
-         "speedup_vs_torch_compile": {"train_samples_per_s": 1.9}}
+         "speedup_vs_torch_compile": {"train_samples_per_s": 1.9},
+         "train_vs_torch": {"cs_lstm": {"train_samples_per_s_devices": {"1": 1500.0, "2": 2500.0},
+                                        "torch_train_samples_per_s": 1000.0, "speedup_vs_torch": {"1": 1.5, "2": 2.5}}}}
     table = bench_table(b)
     assert "2026-12-21, x86_64, 2 cores" in table and "| 1,234 samples/s |" in table
     assert "| the same on 2 CPU devices | 2,000 samples/s |" in table and "| 0.9 / 1.5 ms |" in table
@@ -37,6 +39,8 @@ def test_the_benchmark_block_shows_bench_json_as_it_is():
     assert "combined" not in table  # a figure that was not measured is not shown
     assert "| against the PyTorch eager reference: training / training on 2 devices | ×2.1 / ×2.5 |" in table
     assert "| against the PyTorch torch.compile'd reference: training | ×1.9 |" in table
+    assert ("| training, cs_lstm, on 1 / 2 device(s), against the PyTorch reference's cs_lstm | 1,500 / 2,500 "
+            "samples/s (×1.5 / ×2.5 eager) |") in table  # no compiled reference in this file: not shown
 
 
 def test_the_table_shows_each_variant_as_its_json_has_it():

@@ -323,8 +323,14 @@ RAW_COLUMNS = ["Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X
 
 
 def write_raw(df: pd.DataFrame, path: str | os.PathLike) -> Path:
-    """Writes `df` as a raw NGSIM text file (18 columns, no header), atomically."""
-    text = df.to_csv(sep=" ", header=False, index=False, float_format="%.3f", lineterminator="\n")
+    """Writes `df` as a raw NGSIM text file (18 columns, no header), atomically: the text of
+    pandas' `to_csv(sep=" ", float_format="%.3f")`, one %-format per row, about 5x faster
+    (its per-value formatting was two thirds of generating the embedded default)."""
+    if df.isna().to_numpy().any():  # pandas writes a missing value as an empty field
+        text = df.to_csv(sep=" ", header=False, index=False, float_format="%.3f", lineterminator="\n")
+    else:
+        fmt = " ".join("%d" if np.issubdtype(t, np.integer) else "%.3f" for t in df.dtypes) + "\n"
+        text = "".join([fmt % row for row in zip(*(df[c].tolist() for c in df.columns))])
     return write_atomic_text(Path(path), text)
 
 

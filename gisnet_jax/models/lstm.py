@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 Array = jax.Array
 
-__all__ = ["lstm_step", "lstm_final", "lstm_repeat", "lstm_final_reference", "lstm_repeat_reference", "UNROLL"]
+__all__ = ["lstm_step", "lstm_final", "lstm_repeat", "lstm_final_reference", "lstm_repeat_reference", "UNROLL", "TRAIN_UNROLL"]
 
 
 def _unroll_setting():
@@ -38,8 +38,21 @@ def _unroll_setting():
 
 
 UNROLL = _unroll_setting()
+# the forward passes that a gradient follows (training): four steps per loop iteration ran as
+# fast as a full unroll and compiled the train step about 4 s faster (10.4-12.3 against
+# 6.8-7.9 s; the loss bit for bit the same; 2026-12-23, docs/history.md). Inference and
+# evaluation keep UNROLL: a batch of 1,024 ran 5-12% slower with four.
+TRAIN_UNROLL = int(os.environ.get("GISNET_LSTM_TRAIN_UNROLL", "4"))
 # backward passes: two steps per loop iteration measured fastest (of 1, 2, 4 and full)
 BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "2"))
+
+
+def _unroll(which):
+    """The scan's unroll: TRAIN_UNROLL under a gradient ("train"), else UNROLL; with UNROLL an
+    integer (GISNET_LSTM_UNROLL, the tests' 1) the smaller of the two."""
+    if which != "train":
+        return UNROLL
+    return TRAIN_UNROLL if UNROLL is True else min(UNROLL, TRAIN_UNROLL)
 
 
 def _cell(z, c):
@@ -85,7 +98,7 @@ def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
     return _final_fwd(xs, wx, wh, b)[0]
 
 
-def _final_fwd(xs, wx, wh, b):
+def _final_fwd(xs, wx, wh, b, unroll=None):
     w = jnp.concatenate([wx, wh])
     h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
 
@@ -94,7 +107,7 @@ def _final_fwd(xs, wx, wh, b):
         _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
         return (h_new, c_new), (h, c)  # the state each step starts from, for the backward pass
 
-    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=UNROLL)
+    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=_unroll(unroll))
     return h, (xs, w, b, h_prev, c_prev)
 
 
@@ -115,7 +128,7 @@ def _final_bwd(saved, dh_last):
     return dxs, dw[:f], dw[f:], db
 
 
-lstm_final.defvjp(_final_fwd, _final_bwd)
+lstm_final.defvjp(lambda *a: _final_fwd(*a, unroll="train"), _final_bwd)
 
 
 def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
@@ -134,7 +147,7 @@ def lstm_repeat(ge: Array, wh: Array, steps: int) -> Array:
     return _repeat_fwd(ge, wh, steps)[0]
 
 
-def _repeat_fwd(ge, wh, steps):
+def _repeat_fwd(ge, wh, steps, unroll=None):
     h0 = jnp.zeros((ge.shape[0], wh.shape[0]), ge.dtype)
 
     def step(carry, _):
@@ -142,7 +155,7 @@ def _repeat_fwd(ge, wh, steps):
         gates, c_new, h_new = _cell(ge + h @ wh, c)
         return (h_new, c_new), (h_new, h, c, jnp.concatenate(gates, -1))
 
-    _, (hs, h_prev, c_prev, gates) = jax.lax.scan(step, (h0, h0), None, length=steps, unroll=UNROLL)
+    _, (hs, h_prev, c_prev, gates) = jax.lax.scan(step, (h0, h0), None, length=steps, unroll=_unroll(unroll))
     return hs, (wh, h_prev, c_prev, gates)
 
 
@@ -163,7 +176,7 @@ def _repeat_bwd(steps, saved, dhs):
     return dge, dwh
 
 
-lstm_repeat.defvjp(_repeat_fwd, _repeat_bwd)
+lstm_repeat.defvjp(lambda ge, wh, steps: _repeat_fwd(ge, wh, steps, unroll="train"), _repeat_bwd)
 
 
 def lstm_repeat_reference(ge: Array, wh: Array, steps: int) -> Array:
