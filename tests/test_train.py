@@ -459,7 +459,8 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
 
 @pytest.mark.slow
 def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "experiments.bench", "--steps", "2", "--prepare-files", "0"],
+    r = subprocess.run([sys.executable, "-m", "experiments.bench", "--steps", "2", "--prepare-files", "0", "--devices", "1",
+                        "--also-train"],  # the fewest figures: each one starts its own process
                        capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     skipped = [line for line in r.stdout.splitlines() if "reference skipped" in line]
@@ -467,7 +468,7 @@ def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(t
     assert "wrote bench.json" in r.stdout
     figures = json.loads((tmp_path / "bench.json").read_text())
     assert figures["train_samples_per_s"] > 0 and figures["train_first_step_s"] > 0
-    assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures
+    assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures and figures["peak_rss_mb"] > 0
 
 
 def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
