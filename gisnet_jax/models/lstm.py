@@ -47,10 +47,10 @@ TRAIN_UNROLL = int(os.environ.get("GISNET_LSTM_TRAIN_UNROLL", "4"))
 BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "2"))
 
 
-def _unroll(which):
-    """The scan's unroll: TRAIN_UNROLL under a gradient ("train"), else UNROLL; with UNROLL an
-    integer (GISNET_LSTM_UNROLL, the tests' 1) the smaller of the two."""
-    if which != "train":
+def _unroll(grad: bool):
+    """The forward scan's unroll: TRAIN_UNROLL where a gradient follows (`grad`), else UNROLL;
+    with UNROLL an integer (GISNET_LSTM_UNROLL, the tests' 1) the smaller of the two."""
+    if not grad:
         return UNROLL
     return TRAIN_UNROLL if UNROLL is True else min(UNROLL, TRAIN_UNROLL)
 
@@ -98,7 +98,7 @@ def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
     return _final_fwd(xs, wx, wh, b)[0]
 
 
-def _final_fwd(xs, wx, wh, b, unroll=None):
+def _final_fwd(xs, wx, wh, b, grad=False):
     w = jnp.concatenate([wx, wh])
     h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
 
@@ -107,7 +107,7 @@ def _final_fwd(xs, wx, wh, b, unroll=None):
         _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
         return (h_new, c_new), (h, c)  # the state each step starts from, for the backward pass
 
-    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=_unroll(unroll))
+    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=_unroll(grad))
     return h, (xs, w, b, h_prev, c_prev)
 
 
@@ -128,7 +128,7 @@ def _final_bwd(saved, dh_last):
     return dxs, dw[:f], dw[f:], db
 
 
-lstm_final.defvjp(lambda *a: _final_fwd(*a, unroll="train"), _final_bwd)
+lstm_final.defvjp(functools.partial(_final_fwd, grad=True), _final_bwd)
 
 
 def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
@@ -147,7 +147,7 @@ def lstm_repeat(ge: Array, wh: Array, steps: int) -> Array:
     return _repeat_fwd(ge, wh, steps)[0]
 
 
-def _repeat_fwd(ge, wh, steps, unroll=None):
+def _repeat_fwd(ge, wh, steps, grad=False):
     h0 = jnp.zeros((ge.shape[0], wh.shape[0]), ge.dtype)
 
     def step(carry, _):
@@ -155,7 +155,7 @@ def _repeat_fwd(ge, wh, steps, unroll=None):
         gates, c_new, h_new = _cell(ge + h @ wh, c)
         return (h_new, c_new), (h_new, h, c, jnp.concatenate(gates, -1))
 
-    _, (hs, h_prev, c_prev, gates) = jax.lax.scan(step, (h0, h0), None, length=steps, unroll=_unroll(unroll))
+    _, (hs, h_prev, c_prev, gates) = jax.lax.scan(step, (h0, h0), None, length=steps, unroll=_unroll(grad))
     return hs, (wh, h_prev, c_prev, gates)
 
 
@@ -176,7 +176,7 @@ def _repeat_bwd(steps, saved, dhs):
     return dge, dwh
 
 
-lstm_repeat.defvjp(lambda ge, wh, steps: _repeat_fwd(ge, wh, steps, unroll="train"), _repeat_bwd)
+lstm_repeat.defvjp(functools.partial(_repeat_fwd, grad=True), _repeat_bwd)
 
 
 def lstm_repeat_reference(ge: Array, wh: Array, steps: int) -> Array:
