@@ -286,8 +286,7 @@ def in_child(devices: int, fn: str, *args):
     if r.returncode != 0:
         raise GisnetError(f"the benchmark's {fn}{tuple(args)} failed in its child process (exit status "
                           f"{r.returncode}):\n{r.stderr.strip()}")
-    result, peak_mb = json.loads(r.stdout.strip().splitlines()[-1])
-    return result, peak_mb
+    return tuple(json.loads(r.stdout.strip().splitlines()[-1]))
 
 
 def run_reference(a, compile: bool = False, model: str | None = None) -> dict | None:
@@ -361,9 +360,21 @@ def main(argv=None):
     peaks = []
 
     def child(devices, fn, *args):
-        result, peak_mb = in_child(devices, fn, *args)
-        peaks.append(peak_mb)
+        result, peak = in_child(devices, fn, *args)
+        peaks.append(peak)
         return result
+
+    def references(model):  # (key suffix, figures) of the reference eager, then torch.compile'd, that ran
+        for compiled in ((False,) if a.no_torch_compile else (False, True)) if a.torch_python else ():
+            ref = run_reference(a, compile=compiled, model=model)
+            if ref is not None:
+                yield "_compile" if compiled else "", ref
+
+    def on_devices(model):  # {"N": samples/s} with each batch split across --devices devices, or {} for one
+        if a.devices < 2:
+            return {}
+        return {str(a.devices): round(child(a.devices, "bench_train_devices", model, a.batch, a.nbrs, a.steps,
+                                            a.devices), 1)}
 
     sps, compile_s = child(1, "bench_train", a.model, a.batch, a.nbrs, a.steps)
     out["train_samples_per_s"], out["train_first_step_s"] = round(sps, 1), round(compile_s, 2)
@@ -376,11 +387,10 @@ def main(argv=None):
     out["sim_vehicle_s_per_s"] = round(child(1, "bench_replay", 1024, a.nbrs))
     print(f"replay simulator: {out['sim_vehicle_s_per_s']:,} simulated vehicle-seconds per second (gail_gru driving "
           f"1,024 scenes, {a.nbrs} replayed neighbours each)", flush=True)
-    out["train_samples_per_s_devices"] = {"1": out["train_samples_per_s"]}
+    out["train_samples_per_s_devices"] = {"1": out["train_samples_per_s"], **on_devices(a.model)}
     if a.devices > 1:
-        sps_n = child(a.devices, "bench_train_devices", a.model, a.batch, a.nbrs, a.steps, a.devices)
-        out["train_samples_per_s_devices"][str(a.devices)] = round(sps_n, 1)
-        print(f"train on {a.devices} CPU devices: {sps_n:.1f} samples/s", flush=True)
+        print(f"train on {a.devices} CPU devices: {out['train_samples_per_s_devices'][str(a.devices)]} samples/s",
+              flush=True)
     out.update(child(1, "bench_infer", a.model, a.nbrs))
     print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
           f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)
@@ -398,26 +408,16 @@ def main(argv=None):
     if not a.torch_python:
         print("reference skipped: no --torch-python given (the python of a venv with torch runs "
               f"{REFERENCE.name} beside these figures)")
-    for compiled in ((False,) if a.no_torch_compile else (False, True)) if a.torch_python else ():
-        ref = run_reference(a, compile=compiled)
-        if ref is not None:
-            suffix = "_compile" if compiled else ""
-            out[f"torch_reference{suffix}"] = ref
-            out[f"speedup_vs_torch{suffix}"] = speedups(out, ref, a.devices)
+    for suffix, ref in references(a.model):
+        out[f"torch_reference{suffix}"] = ref
+        out[f"speedup_vs_torch{suffix}"] = speedups(out, ref, a.devices)
     for m in (m for m in a.compare_train if m != a.model) if a.torch_python else ():
-        c = {"train_samples_per_s_devices": {"1": round(child(1, "bench_train", m, a.batch, a.nbrs, a.steps)[0], 1)}}
-        if a.devices > 1:
-            c["train_samples_per_s_devices"][str(a.devices)] = round(
-                child(a.devices, "bench_train_devices", m, a.batch, a.nbrs, a.steps, a.devices), 1)
-        print(f"train {m} on 1 / {a.devices} devices: {' / '.join(map(str, c['train_samples_per_s_devices'].values()))} "
-              "samples/s", flush=True)
-        for compiled in (False,) if a.no_torch_compile else (False, True):
-            ref = run_reference(a, compile=compiled, model=m)
-            if ref is not None:
-                suffix = "_compile" if compiled else ""
-                c[f"torch{suffix}_train_samples_per_s"] = ref["train_samples_per_s"]
-                c[f"speedup_vs_torch{suffix}"] = {n: round(v / ref["train_samples_per_s"], 2)
-                                                  for n, v in c["train_samples_per_s_devices"].items()}
+        sps_m = {"1": round(child(1, "bench_train", m, a.batch, a.nbrs, a.steps)[0], 1), **on_devices(m)}
+        print(f"train {m} on 1 / {a.devices} devices: {' / '.join(map(str, sps_m.values()))} samples/s", flush=True)
+        c = {"train_samples_per_s_devices": sps_m}
+        for suffix, ref in references(m):
+            c[f"torch{suffix}_train_samples_per_s"] = ref["train_samples_per_s"]
+            c[f"speedup_vs_torch{suffix}"] = {n: round(v / ref["train_samples_per_s"], 2) for n, v in sps_m.items()}
         out.setdefault("train_vs_torch", {})[m] = c
     print(json.dumps(out, indent=2))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
