@@ -13,7 +13,8 @@ Measures, on this machine:
                              second (gail_gru's policy, 1,024 scenes, 5 s closed loop)
   infer_latency_ms_p50/p99   one scene (12 neighbours) through the jitted CPU predictor (its lean
                              path; ..._general: the general path, timed in turn with it)
-  infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor
+  infer_samples_per_s_b1024  batches of 1,024 scenes through the predictor, split across
+                             --devices CPU devices as experiments.predict splits them
   prepare_rows_per_s         reading + protocol + cache of synthetic NGSIM-size input
                              (6 raw files of 15 simulated minutes, about 0.9 GB; generated
                              once into the cache root, then reused)
@@ -186,10 +187,7 @@ def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
     return hist, nbr, cells, np.repeat(np.arange(batch), nbrs).astype(np.int32)
 
 
-def bench_infer(model_name: str, nbrs: int) -> dict:
-    """One-scene latency through `Predictor.predict_scene`, its input checks included (the lean
-    path where the model has one, and beside it, interleaved, the general path), and batch-1,024
-    throughput through `Predictor.predict`."""
+def _predictor(model_name: str, nbrs: int, lean: bool = True):
     import jax
 
     from gisnet_jax.inference import Predictor
@@ -197,7 +195,13 @@ def bench_infer(model_name: str, nbrs: int) -> dict:
 
     model = create_model(model_config(model_name))
     variables = model.init({"params": jax.random.PRNGKey(0)}, synthetic_batch(1, nbrs, seed=1), train=False)
-    pred, general = Predictor(model, variables), Predictor(model, variables, lean=False)
+    return Predictor(model, variables, lean=lean)
+
+
+def bench_infer(model_name: str, nbrs: int) -> dict:
+    """One-scene latency through `Predictor.predict_scene`, its input checks included: the lean
+    path where the model has one, and beside it, interleaved, the general path."""
+    pred, general = _predictor(model_name, nbrs), _predictor(model_name, nbrs, lean=False)
     hist1, nbr1, cell1, _ = plausible_scenes(1, nbrs, seed=1)
     lat = {pred: [], general: []}
     for _ in range(20):
@@ -210,16 +214,25 @@ def bench_infer(model_name: str, nbrs: int) -> dict:
                 p.predict_scene(hist1[0], nbr1, cell1)
                 times.append(time.perf_counter() - t)
     pct = lambda times, q: round(sorted(times)[int(len(times) * q)] * 1e3, 3)
+    out = {"infer_latency_ms_p50": pct(lat[pred], 0.5), "infer_latency_ms_p99": pct(lat[pred], 0.99)}
+    if pred.lean is not None:
+        out.update(infer_latency_ms_p50_general=pct(lat[general], 0.5), infer_latency_ms_p99_general=pct(lat[general], 0.99))
+    return out
+
+
+def bench_infer_batch(model_name: str, nbrs: int) -> dict:
+    """Batch-1,024 throughput through `Predictor.predict`, which splits such a call across the
+    process's CPU devices (as `experiments.predict` has one per core)."""
+    import jax
+
+    pred = _predictor(model_name, nbrs)
     hist, nbr, cell, scene = plausible_scenes(1024, nbrs, seed=2)
     pred.predict(hist, nbr, cell, scene)
     t = time.perf_counter()
     for _ in range(5):
         pred.predict(hist, nbr, cell, scene)
-    out = {"infer_latency_ms_p50": pct(lat[pred], 0.5), "infer_latency_ms_p99": pct(lat[pred], 0.99),
-           "infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1)}
-    if pred.lean is not None:
-        out.update(infer_latency_ms_p50_general=pct(lat[general], 0.5), infer_latency_ms_p99_general=pct(lat[general], 0.99))
-    return out
+    return {"infer_samples_per_s_b1024": round(5 * 1024 / (time.perf_counter() - t), 1),
+            "infer_devices_b1024": len(jax.devices("cpu"))}
 
 
 def bench_prepare(files: int, minutes: float, fmt: str = "raw") -> dict:
@@ -391,7 +404,8 @@ def main(argv=None):
     if a.devices > 1:
         print(f"train on {a.devices} CPU devices: {out['train_samples_per_s_devices'][str(a.devices)]} samples/s",
               flush=True)
-    out.update(child(1, "bench_infer", a.model, a.nbrs))
+    out.update(child(1, "bench_infer", a.model, a.nbrs))  # a user's own process: one device
+    out.update(child(a.devices, "bench_infer_batch", a.model, a.nbrs))  # experiments.predict: one per core
     print(f"infer: p50 {out['infer_latency_ms_p50']} ms, p99 {out['infer_latency_ms_p99']} ms, "
           f"b1024 {out['infer_samples_per_s_b1024']} samples/s", flush=True)
     for fmt in (("raw", "combined") if a.prepare_format == "both" else (a.prepare_format,)) if a.prepare_files else ():

@@ -198,6 +198,11 @@ def results_doc(sweeps: dict) -> str:
         "docs/protocol.md; the per-seed figures are in the JSON files.", ""])
 
 
+def _on_devices(n: int) -> str:
+    """The words ", on N CPU devices" for a figure that ran on more than one device."""
+    return f", on {n} CPU devices" if n > 1 else ""
+
+
 def bench_table(b: dict) -> str:
     """README's benchmark block from bench.json."""
     lines = [f"{b['date']}, {b['machine']}, JAX {b['jax']} on {b['backend']}; `{b.get('command', 'python -m experiments.bench')}`:",
@@ -220,7 +225,8 @@ def bench_table(b: dict) -> str:
                f"{b['infer_latency_ms_p99_general']} ms)" if "infer_latency_ms_p50_general" in b else "")
     lines += [f"| one scene through the predictor, p50 / p99 | {b['infer_latency_ms_p50']} / "
               f"{b['infer_latency_ms_p99']} ms{general} |",
-              f"| batches of 1,024 scenes | {b['infer_samples_per_s_b1024']:,.0f} scenes/s |"]
+              f"| batches of 1,024 scenes{_on_devices(b.get('infer_devices_b1024', 1))} | "
+              f"{b['infer_samples_per_s_b1024']:,.0f} scenes/s |"]
     for key, what in (("prepare", "the six raw files"), ("prepare_combined", "the same traffic as one combined CSV")):
         if f"{key}_seconds" in b:
             lines.append(f"| preparing {what} ({b[f'{key}_input_gb']} GB, {b[f'{key}_rows']:,} rows) | "

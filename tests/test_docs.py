@@ -26,7 +26,7 @@ def test_the_benchmark_block_shows_bench_json_as_it_is():
     b = {"date": "2026-12-21", "machine": "x86_64, 2 cores", "jax": "0.0", "backend": "cpu", "model": "gisnet",
          "batch": 128, "nbrs_per_scene": 12, "train_samples_per_s": 1234.0, "train_samples_per_s_devices":
          {"1": 1234.0, "2": 2000.0}, "infer_latency_ms_p50": 0.9, "infer_latency_ms_p99": 1.5,
-         "infer_samples_per_s_b1024": 40000.0, "prepare_seconds": 30.5, "prepare_input_gb": 0.9,
+         "infer_samples_per_s_b1024": 40000.0, "infer_devices_b1024": 2, "prepare_seconds": 30.5, "prepare_input_gb": 0.9,
          "prepare_rows": 8003078, "prepare_peak_rss_mb": 1800, "command": "python -m experiments.bench",
          "speedup_vs_torch": {"train_samples_per_s": 2.1, "train_samples_per_s_2_devices": 2.5},
          "speedup_vs_torch_compile": {"train_samples_per_s": 1.9},
@@ -35,6 +35,7 @@ def test_the_benchmark_block_shows_bench_json_as_it_is():
     table = bench_table(b)
     assert "2026-12-21, x86_64, 2 cores" in table and "| 1,234 samples/s |" in table
     assert "| the same on 2 CPU devices | 2,000 samples/s |" in table and "| 0.9 / 1.5 ms |" in table
+    assert "| batches of 1,024 scenes, on 2 CPU devices | 40,000 scenes/s |" in table
     assert "| preparing the six raw files (0.9 GB, 8,003,078 rows) | 30.5 s, peak 1,800 MB |" in table
     assert "combined" not in table  # a figure that was not measured is not shown
     assert "| against the PyTorch eager reference: training / training on 2 devices | ×2.1 / ×2.5 |" in table

@@ -469,6 +469,7 @@ def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(t
     figures = json.loads((tmp_path / "bench.json").read_text())
     assert figures["train_samples_per_s"] > 0 and figures["train_first_step_s"] > 0
     assert figures["infer_latency_ms_p50"] > 0 and "torch_reference" not in figures and figures["peak_rss_mb"] > 0
+    assert figures["infer_samples_per_s_b1024"] > 0 and figures["infer_devices_b1024"] == 1  # --devices 1
 
 
 def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
