@@ -38,11 +38,12 @@ def _unroll_setting():
 
 
 UNROLL = _unroll_setting()
-# the forward passes that a gradient follows (training): four steps per loop iteration ran as
-# fast as a full unroll and compiled the train step about 4 s faster (10.4-12.3 against
-# 6.8-7.9 s; the loss bit for bit the same; 2026-12-23, docs/history.md). Inference and
-# evaluation keep UNROLL: a batch of 1,024 ran 5-12% slower with four.
-TRAIN_UNROLL = int(os.environ.get("GISNET_LSTM_TRAIN_UNROLL", "4"))
+# the forward passes that a gradient follows (training): a rolled loop (one step per
+# iteration) ran as fast as four steps or a full unroll and compiled the train step fastest
+# (one device: 7.0-7.1 s against 7.2-10.6 s with four and 10.4-12.3 s fully unrolled; the loss
+# and parameters bit for bit the same; 2026-12-23, docs/history.md). Inference and evaluation
+# keep UNROLL: a batch of 1,024 ran 5-12% slower with four.
+TRAIN_UNROLL = int(os.environ.get("GISNET_LSTM_TRAIN_UNROLL", "1"))
 # backward passes: two steps per loop iteration measured fastest (of 1, 2, 4 and full)
 BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "2"))
 
