@@ -6,7 +6,10 @@
 
 Each tier runs as README says (`python -m pytest -n 2`, and with `-m "not slow"`), in a child
 process, on this machine; a tier that fails stops the command before anything is written.
-Run it on a machine with nothing else running: the figures are wall times.
+The tests share XLA's persistent compilation cache (tests/conftest.py): the first tier runs with
+an empty one, as on a fresh machine (CI), and the next with what the first left, as a repeat run
+has it; the JSON says which. Run it on a machine with nothing else running: the figures are wall
+times.
 """
 
 import argparse
@@ -17,6 +20,7 @@ import re
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,12 +36,12 @@ def counts(summary: str) -> dict:
     return {k: int(n) for n, k in re.findall(r"(\d+) (passed|failed|skipped|errors?|xfailed|xpassed)", summary)}
 
 
-def run_tier(name: str, workers: int, log: Path | None = None) -> dict:
+def run_tier(name: str, workers: int, log: Path | None = None, env: dict | None = None) -> dict:
     """Runs one tier; pytest's output (with the 20 slowest tests) goes to `log` where given."""
     # no -q: pyproject's addopts has one, and a second hides the summary line that is counted
     cmd = [sys.executable, "-m", "pytest", "-n", str(workers), "--durations=20", *TIERS[name]]
     t = time.perf_counter()
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t
     if log is not None:
         write_atomic_text(log, r.stdout + r.stderr)
@@ -72,11 +76,15 @@ def main(argv=None):
         out.update({t: old[t] for t in kept}, date=old["date"])
     if a.logs:
         Path(a.logs).mkdir(parents=True, exist_ok=True)
-    for name in a.tiers:
-        print(f"tier {name}: running", flush=True)
-        out[name] = run_tier(name, a.workers, Path(a.logs) / f"{name}.log" if a.logs else None)
-        print(f"tier {name}: {out[name]['passed']} passed, {out[name]['skipped']} skipped in "
-              f"{out[name]['seconds'] / 60:.1f} min", flush=True)
+    with tempfile.TemporaryDirectory(prefix="gisnet-time-tests-xla-cache-") as cache:
+        env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache}
+        for i, name in enumerate(a.tiers):
+            print(f"tier {name}: running", flush=True)
+            out[name] = run_tier(name, a.workers, Path(a.logs) / f"{name}.log" if a.logs else None, env)
+            out[name]["compilation_cache"] = "empty" if i == 0 else "warm"
+            print(f"tier {name}: {out[name]['passed']} passed, {out[name]['skipped']} skipped in "
+                  f"{out[name]['seconds'] / 60:.1f} min ({out[name]['compilation_cache']} compilation cache)",
+                  flush=True)
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     write_atomic_text(Path(a.json), json.dumps(out, indent=2) + "\n")
     print(f"wrote {a.json}")

@@ -264,12 +264,24 @@ def _minutes(seconds: float) -> str:
     return f"{m} min {s} s"
 
 
+TIER_TARGETS = {"full": 25, "not_slow": 5}  # minutes on 2 cores, as README promises
+
+
 def tiers_line(t: dict) -> str:
-    """README's sentence on the test tiers from experiments.time_tests's JSON."""
-    n = lambda tier: f"{tier['passed'] + tier['skipped']} tests, {_minutes(tier['seconds'])}"
-    return (f"Step 3 is the full suite: under 25 minutes on 2 cores ({n(t['full'])} on {t['date']}, "
-            f"{t['machine']}). `{t['not_slow']['command']}` skips the end-to-end runs: under 5 minutes "
-            f"({n(t['not_slow'])}). Written by `python -m experiments.time_tests`.\n")
+    """README's sentence on the test tiers from experiments.time_tests's JSON.
+
+    A tier is said to be under its target only where the figure measured is."""
+    caches = {"empty": "from an empty compilation cache, as on a fresh machine",
+              "warm": "with the compilation cache the full suite left"}
+
+    def n(name):
+        tier = t[name]
+        under = f"under {TIER_TARGETS[name]} minutes, " if tier["seconds"] < 60 * TIER_TARGETS[name] else ""
+        cache = f", {caches[tier['compilation_cache']]}" if tier.get("compilation_cache") in caches else ""
+        return f"{under}{tier['passed'] + tier['skipped']} tests in {_minutes(tier['seconds'])}{cache}"
+
+    return (f"Step 3 is the full suite ({n('full')}; {t['date']}, {t['machine']}). `{t['not_slow']['command']}` "
+            f"skips the end-to-end runs ({n('not_slow')}). Written by `python -m experiments.time_tests`.\n")
 
 
 def readme_with_table(readme: str, sweeps: dict, bench: dict | None = None, tests: dict | None = None) -> str:

@@ -121,4 +121,10 @@ def test_the_test_tiers_line_shows_what_time_tests_measured():
          "full": {"command": "python -m pytest -n 2", "seconds": 811.2, "passed": 313, "skipped": 4},
          "not_slow": {"command": "python -m pytest -n 2 -m not slow", "seconds": 264.4, "passed": 262, "skipped": 4}}
     line = tiers_line(t)
-    assert "(317 tests, 13 min 31 s on 2026-12-22, x86_64, 2 cores)" in line and "(266 tests, 4 min 24 s)" in line
+    assert "(under 25 minutes, 317 tests in 13 min 31 s; 2026-12-22, x86_64, 2 cores)" in line
+    assert "(under 5 minutes, 266 tests in 4 min 24 s)" in line
+    t["full"].update(seconds=1560.0, compilation_cache="empty")
+    t["not_slow"].update(seconds=290.0, compilation_cache="warm")
+    line = tiers_line(t)  # a target missed is not claimed; the cache each tier ran with is said
+    assert "(317 tests in 26 min 0 s, from an empty compilation cache, as on a fresh machine;" in line
+    assert "(under 5 minutes, 266 tests in 4 min 50 s, with the compilation cache the full suite left)" in line
