@@ -187,7 +187,8 @@ def plausible_scenes(batch: int, nbrs: int, seed: int = 0):
     return hist, nbr, cells, np.repeat(np.arange(batch), nbrs).astype(np.int32)
 
 
-def _predictor(model_name: str, nbrs: int, lean: bool = True):
+def _predictors(model_name: str, nbrs: int, *leans: bool) -> list:
+    """A predictor of one freshly initialised model for each of `leans` (its lean path or not)."""
     import jax
 
     from gisnet_jax.inference import Predictor
@@ -195,13 +196,13 @@ def _predictor(model_name: str, nbrs: int, lean: bool = True):
 
     model = create_model(model_config(model_name))
     variables = model.init({"params": jax.random.PRNGKey(0)}, synthetic_batch(1, nbrs, seed=1), train=False)
-    return Predictor(model, variables, lean=lean)
+    return [Predictor(model, variables, lean=lean) for lean in leans]
 
 
 def bench_infer(model_name: str, nbrs: int) -> dict:
     """One-scene latency through `Predictor.predict_scene`, its input checks included: the lean
     path where the model has one, and beside it, interleaved, the general path."""
-    pred, general = _predictor(model_name, nbrs), _predictor(model_name, nbrs, lean=False)
+    pred, general = _predictors(model_name, nbrs, True, False)
     hist1, nbr1, cell1, _ = plausible_scenes(1, nbrs, seed=1)
     lat = {pred: [], general: []}
     for _ in range(20):
@@ -225,7 +226,7 @@ def bench_infer_batch(model_name: str, nbrs: int) -> dict:
     process's CPU devices (as `experiments.predict` has one per core)."""
     import jax
 
-    pred = _predictor(model_name, nbrs)
+    pred, = _predictors(model_name, nbrs, True)
     hist, nbr, cell, scene = plausible_scenes(1024, nbrs, seed=2)
     pred.predict(hist, nbr, cell, scene)
     t = time.perf_counter()

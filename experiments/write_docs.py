@@ -198,11 +198,6 @@ def results_doc(sweeps: dict) -> str:
         "docs/protocol.md; the per-seed figures are in the JSON files.", ""])
 
 
-def _on_devices(n: int) -> str:
-    """The words ", on N CPU devices" for a figure that ran on more than one device."""
-    return f", on {n} CPU devices" if n > 1 else ""
-
-
 def bench_table(b: dict) -> str:
     """README's benchmark block from bench.json."""
     lines = [f"{b['date']}, {b['machine']}, JAX {b['jax']} on {b['backend']}; `{b.get('command', 'python -m experiments.bench')}`:",
@@ -223,9 +218,11 @@ def bench_table(b: dict) -> str:
                      f"{b['sim_vehicle_s_per_s']:,} simulated vehicle-seconds per second |")
     general = (f" (the general path, timed in turn: {b['infer_latency_ms_p50_general']} / "
                f"{b['infer_latency_ms_p99_general']} ms)" if "infer_latency_ms_p50_general" in b else "")
+    n = b.get("infer_devices_b1024", 1)
+    on_devices = f", on {n} CPU devices" if n > 1 else ""
     lines += [f"| one scene through the predictor, p50 / p99 | {b['infer_latency_ms_p50']} / "
               f"{b['infer_latency_ms_p99']} ms{general} |",
-              f"| batches of 1,024 scenes{_on_devices(b.get('infer_devices_b1024', 1))} | "
+              f"| batches of 1,024 scenes{on_devices} | "
               f"{b['infer_samples_per_s_b1024']:,.0f} scenes/s |"]
     for key, what in (("prepare", "the six raw files"), ("prepare_combined", "the same traffic as one combined CSV")):
         if f"{key}_seconds" in b:
@@ -264,18 +261,17 @@ def _minutes(seconds: float) -> str:
     return f"{m} min {s} s"
 
 
-TIER_TARGETS = {"full": 25, "not_slow": 5}  # minutes on 2 cores, as README promises
+TIER_TARGETS = {"full": 25, "not_slow": 5}  # minutes on 2 cores that each tier is to stay under
 
 
 def tiers_line(t: dict) -> str:
     """README's sentence on the test tiers from experiments.time_tests's JSON.
 
     A tier is said to be under its target only where the figure measured is."""
-    caches = {"empty": "from an empty compilation cache, as on a fresh machine",
-              "warm": "with the compilation cache the full suite left"}
-
     def n(name):
-        tier = t[name]
+        tier, other = t[name], "the not-slow tier" if name == "full" else "the full suite"
+        caches = {"empty": "from an empty compilation cache, as on a fresh machine",
+                  "warm": f"with the compilation cache {other} left"}  # time_tests: the second tier run
         under = f"under {TIER_TARGETS[name]} minutes, " if tier["seconds"] < 60 * TIER_TARGETS[name] else ""
         cache = f", {caches[tier['compilation_cache']]}" if tier.get("compilation_cache") in caches else ""
         return f"{under}{tier['passed'] + tier['skipped']} tests in {_minutes(tier['seconds'])}{cache}"
