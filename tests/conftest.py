@@ -11,9 +11,11 @@ os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
 # Many tests, and the scripts they start, compile the same small models: XLA's persistent
 # compilation cache shares those compilations across tests, processes and runs. Entries are
 # keyed by the compiled program, the JAX version and the flags, so a stale entry is never used.
+# Every program is kept, the small ones too: the eager ops of a script or an eager-mode test
+# each compile in a tenth of a second, and a test run compiles thousands of them.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(tempfile.gettempdir()) / f"gisnet-jax-tests-xla-cache-{os.getuid()}"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 

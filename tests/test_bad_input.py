@@ -236,9 +236,9 @@ def test_training_uses_the_cache_that_prepare_ngsim_wrote(synth_dir, tmp_path):
 
 
 @pytest.mark.slow
-def test_sigint_at_step_130_saves_it_and_the_same_run_resumes_from_130(synth_dir, tmp_path):
-    """A real SIGINT at step 130 of an --eval-every 150 run: the loop finishes the step, saves
-    it and raises Interrupted(130); the same run resumes from step 130, and ends where an
+def test_sigint_at_step_45_saves_it_and_the_same_run_resumes_from_45(synth_dir, tmp_path):
+    """A real SIGINT at step 45 of an --eval-every 50 run: the loop finishes the step, saves
+    it and raises Interrupted(45); the same run resumes from step 45, and ends where an
     uninterrupted run ends."""
     import signal
 
@@ -247,22 +247,22 @@ def test_sigint_at_step_130_saves_it_and_the_same_run_resumes_from_130(synth_dir
     from gisnet_jax.interrupts import Interrupted
     from gisnet_jax.training import train_and_evaluate
 
-    cfg = make_config("smoke", data_dir=str(synth_dir), max_steps=160, eval_every=150, batch_size=8,
-                      eval_batches=1, **{"train.eval_batch_size": 16, "train.bn_batches": 1})
+    cfg = make_config("smoke", data_dir=str(synth_dir), max_steps=60, eval_every=50, batch_size=8,
+                      eval_batches=1, **{"train.eval_batch_size": 256, "train.bn_batches": 1})
     wd = tmp_path / "run"
 
-    def at_130(step, _):
-        if step == 130:
+    def at_45(step, _):
+        if step == 45:
             assert signal.getsignal(signal.SIGINT) is interrupts._on_sigint_deferred  # never the default handler
             signal.raise_signal(signal.SIGINT)
 
     with pytest.raises(Interrupted) as e:
-        train_and_evaluate(cfg, wd, log=lambda *a: None, progress=False, on_step=at_130)
-    assert e.value.saved_step == 130 and e.value.workdir == wd
+        train_and_evaluate(cfg, wd, log=lambda *a: None, progress=False, on_step=at_45)
+    assert e.value.saved_step == 45 and e.value.workdir == wd
     assert not (wd / "results.json").exists() and not interrupts.pending()
     lines = []
     res = train_and_evaluate(cfg, wd, log=lines.append, progress=False)
-    assert "resuming from step 130 (epoch" in " ".join(map(str, lines)), lines
+    assert "resuming from step 45 (epoch" in " ".join(map(str, lines)), lines
     again = train_and_evaluate(cfg, tmp_path / "straight", log=lambda *a: None, progress=False)
     np.testing.assert_array_equal(res["rmse_m"], again["rmse_m"])
 

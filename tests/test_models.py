@@ -312,17 +312,17 @@ def test_overfits_eight_scenes(name, prepared):
     # the paper's output form: with the default CV residual these near-constant-velocity
     # scenes start close to the truth, and the test is of the networks' capacity
     model = create_model(model_config(name, dropout=0.0, output="displacement"))
-    tx = optax.adam(1e-3)
+    tx = optax.adam(3e-3)
     state = init_state(model, tx, b, 0)
     step = make_train_step(model, tx)
     first = None
-    for i in range(400):
+    for i in range(100):
         state, m = step(state, b)
         assert np.isfinite(float(m["loss"])) and np.isfinite(float(m["grad_norm"]))
         first = first if first is not None else float(m["loss"])
     v = {"params": state.params, "batch_stats": state.batch_stats}
     final = float(masked_mse(_pred(model.apply(v, b, train=False)), b))
-    assert final < 0.1 * first, (first, final)
+    assert final < 0.01 * first, (first, final)  # each model gets under 1e-3 of it
 
 
 @pytest.mark.parametrize("unroll", [1, True])

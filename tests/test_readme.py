@@ -14,10 +14,10 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 
 # appended to each script's command line (argparse keeps the last value of a flag)
+SMALL_EVAL = ["--eval-batches", "1", "--train.eval_batch_size", "256", "--train.bn_batches", "1"]
 TINY = {
-    "train_ngsim": ["--max-steps", "4", "--batch-size", "16", "--eval-every", "2", "--eval-batches", "1",
-                    "--no-progress"],
-    "ablation": ["--max-steps", "4", "--batch-size", "16", "--eval-every", "2", "--eval-batches", "1", "--seeds", "0",
+    "train_ngsim": ["--max-steps", "4", "--batch-size", "16", "--eval-every", "2", *SMALL_EVAL, "--no-progress"],
+    "ablation": ["--max-steps", "4", "--batch-size", "16", "--eval-every", "2", *SMALL_EVAL, "--seeds", "0",
                  "--no-progress"],
     "make_synthetic": ["--minutes", "0.3"],
     "evaluate": ["--no-progress"],

@@ -172,8 +172,9 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
 
     wd = tmp_path / "run"
     port = _free_port()
-    args = ["--data-dir", str(synth_dir), "--batch-size", "16", "--max-steps", "60", "--eval-every", "10",
-            "--eval-batches", "1", "--train.patience", "100", "--no-progress", "--workdir", str(wd),
+    args = ["--data-dir", str(synth_dir), "--batch-size", "16", "--max-steps", "20", "--eval-every", "10",
+            "--eval-batches", "1", "--train.eval_batch_size", "256", "--train.bn_batches", "1",
+            "--train.patience", "100", "--no-progress", "--workdir", str(wd),
             "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
@@ -208,7 +209,7 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
             p.kill()
     assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
     assert "resuming from step" in outs[0][0]
-    assert json.loads((wd / "results.json").read_text())["train_steps"] == 60
+    assert json.loads((wd / "results.json").read_text())["train_steps"] == 20
 
 
 @needs_two

@@ -421,8 +421,9 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     import time
 
     wd = tmp_path / "run"
-    args = ["--data-dir", str(synth_dir), "--workdir", str(wd), "--batch-size", "16", "--max-steps", "400",
-            "--eval-every", "100", "--eval-batches", "1", "--no-progress"]
+    args = ["--data-dir", str(synth_dir), "--workdir", str(wd), "--batch-size", "16", "--max-steps", "150",
+            "--eval-every", "50", "--eval-batches", "1", "--train.eval_batch_size", "256", "--train.bn_batches", "1",
+            "--no-progress"]
     # 1. during the first compile: the model line is printed right before the train step compiles
     p = _start_cli(args)
     line = ""
