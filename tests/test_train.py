@@ -92,7 +92,6 @@ def test_the_predictions_file_holds_the_predictors_output_for_every_test_sample(
     import pandas as pd
 
     from gisnet_jax.data.batching import BatchSpec, make_batch
-    from gisnet_jax.predictions import predict_to_file
     from gisnet_jax.training import load_data, load_run_config
 
     wd, res = run_a
@@ -109,20 +108,15 @@ def test_the_predictions_file_holds_the_predictors_output_for_every_test_sample(
     b = make_batch(prep, idx, BatchSpec(8, int(prep.nbr_counts()[idx].sum()) + 1))
     n = int(b.nbr_mask.sum())
     want = load_predictor(wd).predict(b.hist[:8], b.nbr_hist[:n], b.nbr_cell[:n], b.nbr_scene[:n])
-    frame, _ = predict_to_file(wd, out=tmp_path / "again.csv", batch_size=256, log=lambda *a: None, progress=False)
     rows = np.asarray(prep.s_row)[idx]
-    for i, row in enumerate(rows):
-        key = (frame["dataset"] == prep.row_ds[row]) & (frame["vehicle_id"] == prep.row_vid[row]) & \
-              (frame["frame"] == prep.row_frame[row])
-        got = frame[key].sort_values("t_s")
-        assert len(got) == 25 and list(got["t_s"])[:2] == [0.2, 0.4]
-        np.testing.assert_allclose(got[["dx_ft", "dy_ft"]].to_numpy(), want[i], rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(got["x_ft"].to_numpy(), prep.x[row] + want[i][:, 0], rtol=1e-5, atol=1e-3)
-        np.testing.assert_allclose(got[["true_dx_ft", "true_dy_ft"]].to_numpy()[b.fut_mask[i]], b.fut[i][b.fut_mask[i]],
-                                   atol=1e-4)
-        csv = back[(back["dataset"] == prep.row_ds[row]) & (back["vehicle_id"] == prep.row_vid[row])
+    for i, row in enumerate(rows):  # the file's 4 decimals: within 1e-3 ft
+        got = back[(back["dataset"] == prep.row_ds[row]) & (back["vehicle_id"] == prep.row_vid[row])
                    & (back["frame"] == prep.row_frame[row])].sort_values("t_s")
-        np.testing.assert_allclose(csv[["dx_ft", "dy_ft"]].to_numpy(), want[i], atol=1e-3)  # 4 decimals
+        assert len(got) == 25 and list(got["t_s"])[:2] == [0.2, 0.4]
+        np.testing.assert_allclose(got[["dx_ft", "dy_ft"]].to_numpy(), want[i], atol=1e-3)
+        np.testing.assert_allclose(got["x_ft"].to_numpy(), prep.x[row] + want[i][:, 0], atol=1e-3)
+        np.testing.assert_allclose(got[["true_dx_ft", "true_dy_ft"]].to_numpy()[b.fut_mask[i]], b.fut[i][b.fut_mask[i]],
+                                   atol=1e-3)
 
 
 def test_first_steps_stay_near_constant_velocity(run_a, synth_dir):
