@@ -15,6 +15,7 @@ from gisnet_jax.cli import run_cli
 from gisnet_jax.evaluate import rmse_summary, rmse_table_md
 from gisnet_jax.io import write_atomic_text
 from gisnet_jax.training import evaluate_workdir
+from gisnet_jax.training.sharding import configure_local_devices, parse_devices
 
 
 def main(argv=None):
@@ -24,9 +25,13 @@ def main(argv=None):
     p.add_argument("--split", default="test", choices=["train", "val", "test", "all"],
                    help="split to score; 'all' scores every sample (default test)")
     p.add_argument("--out", help="output JSON (default <workdir>/eval-<data>-<split>.json)")
+    p.add_argument("--devices", type=parse_devices, default="auto",
+                   help="devices that share each batch: auto (default: one per core) or a count")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    res, out = evaluate_workdir(a.workdir, a.data_dir, a.split, a.out, progress=not a.no_progress)
+    configure_local_devices(a.devices)  # before anything starts a JAX backend
+    res, out = evaluate_workdir(a.workdir, a.data_dir, a.split, a.out, progress=not a.no_progress,
+                                devices=a.devices)
     table = Path(out).with_suffix(".md")
     write_atomic_text(table, rmse_table_md([res], res["data"], res["options"]))
     print(rmse_summary([res]))

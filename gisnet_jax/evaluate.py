@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gisnet_jax.data.batching import BatchSpec, iterate_batches
+from gisnet_jax.data.batching import BatchSpec, iterate_batches, make_batch, nbr_budget
 from gisnet_jax.data.protocol import N_CELLS, Prepared
 from gisnet_jax.models.gisnet import N_LAT, N_LON, maneuver_classes
 from gisnet_jax.models.social import GRID_ROWS
@@ -175,22 +175,27 @@ def _displacement_sums(modes, batch):
 
 def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, spec: BatchSpec, *,
                    collect: bool = False, max_batches: int | None = None, progress: bool = False,
-                   desc: str = "eval") -> dict:
-    """RMSE over `indices` (in order). With collect=True also returns every prediction."""
+                   desc: str = "eval", devices=None) -> dict:
+    """RMSE over `indices` (in order). With collect=True also returns every prediction.
+
+    `devices` (several local devices; default one) share each batch: spec.batch_size /
+    len(devices) scenes on each, with their own neighbour budget, side by side. The sums
+    are those of other batches, so the figures agree with one device's to float rounding."""
     totals = {}
     preds, futs, masks, ids = [], [], [], []
-    for i, batch in enumerate(iterate_batches(prep, indices, spec, shuffle=False, progress=progress, desc=desc)):
+    for i, (sums, scored) in enumerate(_scored_batches(eval_step, variables, prep, indices, spec, devices,
+                                                       progress, desc)):
         if max_batches is not None and i >= max_batches:
             break
-        pred, sums = eval_step(variables, batch)
         for k, v in sums.items():
-            totals[k] = totals.get(k, 0.0) + np.asarray(v, np.float64)
+            totals[k] = totals.get(k, 0.0) + v
         if collect:
-            k = int(batch.sample_mask.sum())
-            preds.append(np.asarray(pred)[:k])
-            futs.append(batch.fut[:k])
-            masks.append(batch.fut_mask[:k])
-            ids.append(batch.sample_index[:k])
+            for batch, pred in scored:
+                k = int(batch.sample_mask.sum())
+                preds.append(np.asarray(pred)[:k])
+                futs.append(batch.fut[:k])
+                masks.append(batch.fut_mask[:k])
+                ids.append(batch.sample_index[:k])
     cnt = totals.get("count", np.zeros(25))
     out = {"rmse_m_per_step": rmse_from_sums(totals.get("sq", np.zeros(25)), cnt), "n": int(cnt[0])}
     out["rmse_m"] = out["rmse_m_per_step"][list(HORIZON_STEPS)]
@@ -229,6 +234,50 @@ def evaluate_split(eval_step, variables, prep: Prepared, indices: np.ndarray, sp
         out["mask"] = cat(masks, (0, 25), bool)
         out["sample_index"] = cat(ids, (0,), np.int32)
     return out
+
+
+def _scored_batches(eval_step, variables, prep, indices, spec, devices, progress, desc):
+    """Per batch of `spec`: its sums (float64, over every device's part) and the (batch,
+    prediction) of each part: one, or one per device of `devices`."""
+    d = len(devices) if devices is not None else 1
+    if d == 1 or spec.batch_size % d:
+        for batch in iterate_batches(prep, indices, spec, shuffle=False, progress=progress, desc=desc):
+            pred, sums = eval_step(variables, batch)
+            yield {k: np.asarray(v, np.float64) for k, v in sums.items()}, [(batch, pred)]
+        return
+    sub = BatchSpec(spec.batch_size // d, nbr_budget(prep.nbr_counts(), spec.batch_size // d))
+    mesh, step = _sharded_eval_step(eval_step, tuple(devices))
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    variables = jax.device_put(variables, NamedSharding(mesh, PartitionSpec()))
+    empty = make_batch(prep, np.zeros(0, np.int64), sub)
+
+    def scored(group):
+        group = group + [empty] * (d - len(group))
+        pred, sums = step(variables, jax.tree.map(lambda *xs: np.stack(xs), *group))
+        pred = np.asarray(pred)
+        return {k: np.asarray(v, np.float64).sum(0) for k, v in sums.items()}, list(zip(group, pred))
+
+    group = []
+    for batch in iterate_batches(prep, indices, sub, shuffle=False, progress=progress, desc=desc):
+        group.append(batch)
+        if len(group) == d:
+            yield scored(group)
+            group = []
+    if group:
+        yield scored(group)
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_eval_step(eval_step, devices: tuple):
+    """(mesh, step): `eval_step` on each device's part of a batch stacked [devices, ...]."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("scenes",))
+    local = lambda v, x: jax.tree.map(lambda a: a[None], eval_step(v, jax.tree.map(lambda a: a[0], x)))
+    parts = PartitionSpec("scenes")
+    return mesh, jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(), parts), out_specs=parts,
+                                       check_vma=False))
 
 
 def maneuver_accuracy(confusion_lat, confusion_lon) -> dict:

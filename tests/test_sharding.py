@@ -226,6 +226,35 @@ def test_one_and_two_devices_give_the_same_test_rmse(synth_dir, tmp_path):
     np.testing.assert_allclose(two["rmse_m"], one["rmse_m"], rtol=1e-3)
 
 
+@needs_two
+@pytest.mark.parametrize("n_samples, parts", [(600, 3), (1000, 4)])
+def test_scoring_on_two_devices_gives_the_one_device_figures_and_predictions(prepared, n_samples, parts):
+    """evaluate_split with each batch split across 2 devices: the same RMSE, NLL and context
+    figures to float rounding, and the same predictions in the same sample order; also where
+    the last batch has one device's part only."""
+    from gisnet_jax.data.batching import plan_batches
+    from gisnet_jax.evaluate import evaluate_split, make_eval_step
+    from gisnet_jax.training.data import batch_spec
+
+    prep = prepared[0]
+    idx = prep.split_indices("test")[:n_samples]
+    assert len(plan_batches(prep.nbr_counts(), idx, batch_spec(prep, 256))) == parts  # 3: the last on one device
+    model = create_model(model_config("gisnet", head="gaussian"))
+    first = make_batch(prep, idx[:8], sub_spec(prep, 8, 1))
+    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, first, train=False)
+    step, spec = make_eval_step(model), batch_spec(prep, 512)
+    one = evaluate_split(step, variables, prep, idx, spec, collect=True)
+    two = evaluate_split(step, variables, prep, idx, spec, collect=True, devices=tuple(jax.devices()[:2]))
+    assert one["n"] == two["n"] == n_samples
+    np.testing.assert_array_equal(two["sample_index"], one["sample_index"])
+    np.testing.assert_allclose(two["pred"], one["pred"], rtol=1e-5, atol=1e-4)
+    for k in ("rmse_m_per_step", "nll_per_step", "coverage_2sigma"):
+        np.testing.assert_allclose(two[k], one[k], rtol=1e-5)
+    for group, rec in one["rmse_m_by_context"].items():
+        assert two["rmse_m_by_context"][group]["n"] == rec["n"]
+        np.testing.assert_allclose(two["rmse_m_by_context"][group]["rmse_m"], rec["rmse_m"], rtol=1e-5)
+
+
 def test_auto_takes_the_most_devices_the_sub_batches_allow(prepared):
     """--devices auto: every device that can share the batch's sub-batches (the count divides
     the shard count, or is a multiple of it that divides the sub-batch); one for the models

@@ -70,6 +70,17 @@ class Run:
     mesh: Any = None  # a device mesh when the batch is split across devices
     primary: bool = True  # this process writes the run's files (process 0)
 
+    @property
+    def eval_devices(self) -> tuple | None:
+        """The devices that share each evaluation batch: the run's own, in one process (with
+        several, each process evaluates on one of its devices)."""
+        return eval_devices(self.mesh)
+
+
+def eval_devices(mesh) -> tuple | None:
+    """The local devices of `mesh` that evaluation splits its batches across, or None (one)."""
+    return tuple(mesh.devices.flat) if mesh is not None and jax.process_count() == 1 else None
+
 
 def train_and_evaluate(config: Config, workdir: str | Path, log=print, progress: bool = True,
                        on_step=None, devices: int | str | None = None) -> dict:
@@ -152,7 +163,7 @@ def _train_and_evaluate(config: Config, workdir: Path, log, progress: bool, on_s
         _barrier("results")
         return {"process": jax.process_index(), "train_steps": trained}
     res = evaluate_split(make_eval_step(model), local_copy(eval_variables(state)), prep, test_idx, eval_spec,
-                         collect=True, progress=progress, desc="test")
+                         collect=True, progress=progress, desc="test", devices=eval_devices(mesh))
     results = result_record(config, config, "test", res, data_desc)
     results.update(train_steps=trained, best_step=meta["best_step"],
                    seconds=round(time.perf_counter() - t_start, 1))
@@ -373,8 +384,8 @@ class _Validator:
 
         def compile_both():
             try:
-                batch = next(iterate_batches(self.run.prep, val_idx[: spec.batch_size], spec, shuffle=False))
-                jax.block_until_ready(self.eval_step(variables, batch))
+                evaluate_split(self.eval_step, variables, self.run.prep, val_idx[: spec.batch_size], spec,
+                               devices=self.run.eval_devices)
                 jax.block_until_ready(self.recompute_bn(variables, self.bn_batches[:1]))
             except Exception:  # the evaluation itself compiles them then, and reports what fails
                 pass
@@ -382,14 +393,16 @@ class _Validator:
         threading.Thread(target=compile_both, name="compile-evaluation", daemon=True).start()
 
     def __call__(self, state, step: int):
-        # evaluation runs on one local device of each process, from a copy of the replicated state
+        # batch-norm statistics on one local device of each process, from a copy of the replicated
+        # state; the scoring across the run's devices where it runs in one process
         stats = self.recompute_bn(local_copy(eval_variables(state)), self.bn_batches)
         state = state.replace(batch_stats=replicate(stats, self.run.mesh))
         variables = local_copy(eval_variables(state))
         if not all(bool(jnp.isfinite(x).all()) for x in jax.tree.leaves(variables["params"])):
             raise TrainingDivergedError(f"the parameters became NaN or Inf at step {step}; the last good checkpoint "
                                         f"in {self.run.store.latest.directory} is intact. Try a lower --lr")
-        val = evaluate_split(self.eval_step, variables, self.run.prep, self.run.val_idx, self.run.eval_spec)
+        val = evaluate_split(self.eval_step, variables, self.run.prep, self.run.val_idx, self.run.eval_spec,
+                             devices=self.run.eval_devices)
         return state, val
 
 

@@ -251,8 +251,10 @@ def output_path(workdir: Path, kind: str, data_dir: str | None, split: str, suff
 
 
 def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: str = "test",
-                     out: str | Path | None = None, log=print, progress: bool = True) -> tuple[dict, Path]:
-    """Scores the best checkpoint of `workdir` on a split of its own data or of `data_dir`.
+                     out: str | Path | None = None, log=print, progress: bool = True,
+                     devices: int | str = 1) -> tuple[dict, Path]:
+    """Scores the best checkpoint of `workdir` on a split of its own data or of `data_dir`,
+    each batch split across `devices` of this process ("auto": all of them).
 
     Writes a JSON of results.json's form to `out` (default eval-<data>-<split>.json in the
     workdir); never touches the training run's results.json.
@@ -261,7 +263,12 @@ def evaluate_workdir(workdir: str | Path, data_dir: str | None = None, split: st
     config, model, variables, checkpoint = load_run(workdir)
     data_config, prep, data_desc, idx = split_of_run(config, data_dir, split, log)
     spec = batch_spec(prep, config.train.eval_batch_size)
-    res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split)
+    local = jax.local_devices()
+    n = len(local) if devices == "auto" else devices
+    if n > len(local):
+        raise GisnetError(f"--devices {n}: this process sees {len(local)} devices")
+    res = evaluate_split(make_eval_step(model), variables, prep, idx, spec, progress=progress, desc=split,
+                         devices=tuple(local[:n]) if n > 1 else None)
     result = result_record(config, data_config, split, res, data_desc)
     result.update(workdir=str(workdir), checkpoint=checkpoint)
     out = Path(out) if out is not None else output_path(workdir, "eval", data_dir, split, ".json")
