@@ -19,7 +19,7 @@ from gisnet_jax.models.gisnet import N_LAT, N_LON, maneuver_classes
 from gisnet_jax.models.social import GRID_ROWS
 
 __all__ = ["FT_TO_M", "HORIZON_STEPS", "PUBLISHED", "rmse_from_sums", "rmse_from_predictions", "gaussian_terms",
-           "nll_ft_to_m", "CONTEXT_GROUPS", "context_groups", "make_eval_step", "evaluate_split", "maneuver_accuracy",
+           "nll_ft_to_m", "CONTEXT_GROUPS", "context_groups", "make_eval_step", "evaluate_split", "per_device", "maneuver_accuracy",
            "rmse_table_md", "rmse_summary"]
 
 FT_TO_M = 0.3048
@@ -271,13 +271,20 @@ def _scored_batches(eval_step, variables, prep, indices, spec, devices, progress
 @functools.lru_cache(maxsize=16)
 def _sharded_eval_step(eval_step, devices: tuple):
     """(mesh, step): `eval_step` on each device's part of a batch stacked [devices, ...]."""
+    return per_device(eval_step, devices)
+
+
+def per_device(fn, devices, stacked: int = 1, **jit_options):
+    """(mesh, f): f(shared, *parts) runs fn(shared, *part_j) on device j, side by side, where
+    each of the `stacked` arguments holds one part per device stacked [devices, ...] and so
+    does f's output; `shared` (the variables) is the same on every device."""
     from jax.sharding import Mesh, PartitionSpec
 
     mesh = Mesh(np.array(devices), ("scenes",))
-    local = lambda v, x: jax.tree.map(lambda a: a[None], eval_step(v, jax.tree.map(lambda a: a[0], x)))
+    local = lambda v, *a: jax.tree.map(lambda x: x[None], fn(v, *jax.tree.map(lambda x: x[0], a)))
     parts = PartitionSpec("scenes")
-    return mesh, jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(), parts), out_specs=parts,
-                                       check_vma=False))
+    return mesh, jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec(),) + (parts,) * stacked,
+                                       out_specs=parts, check_vma=False), **jit_options)
 
 
 def maneuver_accuracy(confusion_lat, confusion_lon) -> dict:

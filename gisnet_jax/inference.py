@@ -32,7 +32,7 @@ import numpy as np
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.errors import GisnetError
 from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, REACH_FT, T_FUT, T_HIST
-from gisnet_jax.evaluate import FT_TO_M
+from gisnet_jax.evaluate import FT_TO_M, per_device
 
 __all__ = ["Predictor", "load_predictor", "PredictorInputError", "frame_problems", "frame_terms"]
 
@@ -242,12 +242,10 @@ class Predictor:
         parts' outputs concatenated in order, as one call's would be."""
         d = len(self.cpu_devices)
         if self._sharded is None:
-            from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+            from jax.sharding import NamedSharding, PartitionSpec as P
 
-            mesh = Mesh(np.array(self.cpu_devices), ("scenes",))
-            local = lambda v, *a: jax.tree.map(lambda x: x[None], _apply(self.model, v, *(x[0] for x in a)))
-            fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=(P(),) + (P("scenes"),) * 5,
-                                       out_specs=P("scenes"), check_vma=False), **inference_compiler_options())
+            mesh, fn = per_device(lambda v, *a: _apply(self.model, v, *a), tuple(self.cpu_devices), 5,
+                                  **inference_compiler_options())
             self._sharded = fn, jax.device_put(self.variables, NamedSharding(mesh, P()))
         fn, variables = self._sharded
         b = len(hist)

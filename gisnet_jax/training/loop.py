@@ -70,15 +70,10 @@ class Run:
     mesh: Any = None  # a device mesh when the batch is split across devices
     primary: bool = True  # this process writes the run's files (process 0)
 
-    @property
-    def eval_devices(self) -> tuple | None:
-        """The devices that share each evaluation batch: the run's own, in one process (with
-        several, each process evaluates on one of its devices)."""
-        return eval_devices(self.mesh)
-
 
 def eval_devices(mesh) -> tuple | None:
-    """The local devices of `mesh` that evaluation splits its batches across, or None (one)."""
+    """The devices that share each evaluation batch: the run's own in one process; None (one
+    device) without a mesh or with several processes, each of which evaluates on one."""
     return tuple(mesh.devices.flat) if mesh is not None and jax.process_count() == 1 else None
 
 
@@ -385,7 +380,7 @@ class _Validator:
         def compile_both():
             try:
                 evaluate_split(self.eval_step, variables, self.run.prep, val_idx[: spec.batch_size], spec,
-                               devices=self.run.eval_devices)
+                               devices=eval_devices(self.run.mesh))
                 jax.block_until_ready(self.recompute_bn(variables, self.bn_batches[:1]))
             except Exception:  # the evaluation itself compiles them then, and reports what fails
                 pass
@@ -402,7 +397,7 @@ class _Validator:
             raise TrainingDivergedError(f"the parameters became NaN or Inf at step {step}; the last good checkpoint "
                                         f"in {self.run.store.latest.directory} is intact. Try a lower --lr")
         val = evaluate_split(self.eval_step, variables, self.run.prep, self.run.val_idx, self.run.eval_spec,
-                             devices=self.run.eval_devices)
+                             devices=eval_devices(self.run.mesh))
         return state, val
 
 
