@@ -21,6 +21,12 @@ from gisnet_jax.training import train_and_evaluate
 from gisnet_jax.training.sharding import configure_local_devices, parse_devices, start_distributed
 
 
+def _seconds(v: str) -> int:
+    if not v.isdigit() or int(v) < 10:
+        raise argparse.ArgumentTypeError(f"{v!r}: expected a whole number of seconds, at least 10")
+    return int(v)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train_ngsim", description=__doc__, allow_abbrev=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -32,15 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--devices", type=parse_devices, default="auto",
                    help="auto (default: one per core) or a count of devices")
     s.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0, for a run of several processes")
-    s.add_argument("--num-processes", type=int, help="processes of the run (with --coordinator)")
-    s.add_argument("--process-id", type=int, help="this process's number, 0 .. num-processes - 1")
+    s.add_argument("--num-processes", type=int, metavar="N", help="processes of the run (with --coordinator)")
+    s.add_argument("--process-id", type=int, metavar="I", help="this process's number, 0 .. N - 1")
+    # a process that stops answering is taken as lost after a quarter of it, at least 10 s
+    s.add_argument("--process-timeout", type=_seconds, default=120, metavar="SECONDS",
+                   help="seconds to wait for the others (default 120)")
     return p
 
 
 def main(argv=None):
     a = build_parser().parse_args(argv)
     configure_local_devices(a.devices, a.coordinator)  # before anything starts a JAX backend
-    distributed = start_distributed(a.coordinator, a.num_processes, a.process_id)
+    distributed = start_distributed(a.coordinator, a.num_processes, a.process_id, a.process_timeout)
     import jax
 
     primary = jax.process_index() == 0

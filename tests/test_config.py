@@ -90,7 +90,7 @@ def test_every_field_has_a_flag_with_help_and_every_flag_a_field():
         if f.metadata.get("flag"):
             assert f.metadata["flag"] in by_dest[key], key
     script_flags = {"help", "help_all", "workdir", "no_progress", "preset", "devices", "coordinator",
-                    "num_processes", "process_id"}
+                    "num_processes", "process_id", "process_timeout"}
     fields = {f"{s}.{f.name}" for s, f in fields_of()}
     assert set(by_dest) - fields == script_flags  # every other flag is a field's
     short = [f.metadata["flag"] for _, f in fields_of() if f.metadata.get("flag")]

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import jit_init
 from gisnet_jax.config import TrainConfig, make_config
 from gisnet_jax.data.batching import epoch_order, make_batch
 from gisnet_jax.models import create_model, model_config
@@ -163,8 +164,9 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_path):
     """Two training processes; one is killed after the first checkpoint. The other leaves
-    within 2 minutes, non-zero, with one line saying what happened; the same two commands
-    then resume from the checkpoint and finish."""
+    within 2 minutes (it takes the lost one as lost after --process-timeout / 4 = 10 s),
+    non-zero, with one line saying what happened; the same two commands then resume from the
+    checkpoint and finish."""
     import os
     import subprocess
     import sys
@@ -175,7 +177,7 @@ def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_pat
     args = ["--data-dir", str(synth_dir), "--batch-size", "16", "--max-steps", "20", "--eval-every", "10",
             "--eval-batches", "1", "--train.eval_batch_size", "256", "--train.bn_batches", "1",
             "--train.patience", "100", "--no-progress", "--workdir", str(wd),
-            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-timeout", "40"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
 
     def start(i, port_args=args):
@@ -241,7 +243,7 @@ def test_scoring_on_two_devices_gives_the_one_device_figures_and_predictions(pre
     assert len(plan_batches(prep.nbr_counts(), idx, batch_spec(prep, 256))) == parts  # 3: the last on one device
     model = create_model(model_config("gisnet", head="gaussian"))
     first = make_batch(prep, idx[:8], sub_spec(prep, 8, 1))
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, first, train=False)
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, first, train=False)
     step, spec = make_eval_step(model), batch_spec(prep, 512)
     one = evaluate_split(step, variables, prep, idx, spec, collect=True)
     two = evaluate_split(step, variables, prep, idx, spec, collect=True, devices=tuple(jax.devices()[:2]))
