@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import small_batch
+from conftest import jit_init, small_batch
 from gisnet_jax.inference import Predictor, PredictorInputError
 from gisnet_jax.models import create_model, model_config
 
@@ -16,7 +16,7 @@ def predictor(prepared):
     mcfg = model_config("gisnet")
     model = create_model(mcfg)
     b = small_batch(prepared[0], 8)
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     return Predictor(model, variables, mcfg)
 
 
@@ -98,7 +98,7 @@ def test_predict_scene_takes_what_predict_takes(prepared):
     """return_distribution=True: the one scene's mean, sigma and rho, as predict gives them."""
     mcfg = model_config("gisnet", head="gaussian")
     model = create_model(mcfg)
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
                            small_batch(prepared[0], 8), train=False)
     pred = Predictor(model, variables, mcfg)
     hist, nbr, cell = scene()
@@ -142,7 +142,7 @@ def test_vehicles_ahead_of_the_grid_only_for_a_model_trained_with_them(predictor
     hist, nbr, cell = scene()
     mcfg = model_config("gisnet", nbr_fuse_init="lecun")  # x_info in the output from the start
     model = create_model(mcfg)
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
                            small_batch(prepared[0], 8), train=False)
     far = np.concatenate([nbr, nbr + [-12.0, 100.0], nbr + [-12.0, 140.0]])  # 130, 170 ft ahead in the own lane
     cells = np.r_[cell, 39, 39]

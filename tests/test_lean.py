@@ -5,7 +5,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import small_batch
+from conftest import jit_init, small_batch
 from experiments.bench import plausible_scenes
 from gisnet_jax.inference import Predictor, PredictorInputError
 from gisnet_jax.lean import lean_unsupported
@@ -17,7 +17,7 @@ def predictor(prepared, name="gisnet", graph_ahead_ft=None, **overrides):
     initial value (zero rows, unit variances), so that each enters the prediction."""
     mcfg = model_config(name, **overrides)
     model = create_model(mcfg)
-    variables = model.init({"params": jax.random.PRNGKey(0)}, small_batch(prepared[0], 8), train=False)
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0)}, small_batch(prepared[0], 8), train=False)
     leaves, tree = jax.tree.flatten(variables)
     keys = jax.random.split(jax.random.PRNGKey(1), len(leaves))
     variables = jax.tree.unflatten(tree, [x + 0.1 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])

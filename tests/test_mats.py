@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from conftest import same_budget_batches, small_batch, straight_and_resumed
+from conftest import jit_init, same_budget_batches, small_batch, straight_and_resumed
 from gisnet_jax.data.batching import FUT_OFFSETS
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.models.mats import BEV_ROW_FT, PADDED_ROWS, TARGET_ROW, UNet, agent_tensor
@@ -19,7 +19,7 @@ SMALL = dict(emb_dim=8, enc_dim=16, dec_dim=16)
 
 def _variables_and_apply(name, batch, **kw):
     model = create_model(model_config(name, **SMALL, **kw))
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, batch)
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, batch)
     return model, variables
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import optax
 import pytest
 
-from conftest import small_batch
+from conftest import jit_init, small_batch
 from gisnet_jax.data.batching import Batch
 from gisnet_jax.models import GCN, MODEL_NAMES, create_model, model_config
 from gisnet_jax.models.factory import is_trainable
@@ -20,7 +20,7 @@ MODEL_PARAMS = [pytest.param(m, marks=pytest.mark.slow) if m in ("bc_gru", "gail
 
 
 def _vars(model, batch, seed=0):
-    return model.init({"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(1)}, batch, train=False)
+    return jit_init(model, {"params": jax.random.PRNGKey(seed), "dropout": jax.random.PRNGKey(1)}, batch, train=False)
 
 
 def _random_graph_batch(rng, b, max_k, feat=5):
@@ -357,7 +357,7 @@ def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeyp
 
     b = small_batch(prepared[0], 8)
     model = create_model(model_config(name))
-    variables = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b)
+    variables = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b)
 
     def run():
         def loss(params):

@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 
-from conftest import small_batch
+from conftest import jit_init, small_batch
 from gisnet_jax.config import TrainConfig, make_config
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.training import (eval_variables, init_state, learning_rate, make_optimizer, make_train_step,
@@ -107,7 +107,7 @@ def test_ema_parameters_are_saved_and_scored(synth_dir, tmp_path):
 def test_cv_residual_with_a_silent_decoder_is_the_cv_filter(prepared, output):
     b = small_batch(prepared[0], 8, moving=True)
     model = create_model(model_config("gisnet", output=output))
-    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    v = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     params = jax.tree.map(lambda x: x, v["params"])
     params["decoder"]["out"] = jax.tree.map(jnp.zeros_like, params["decoder"]["out"])
     out = model.apply({**v, "params": params}, b)
@@ -170,7 +170,7 @@ def test_recipe_switches_keep_padding_invariance(prepared, kw):
     b1 = small_batch(prep, 8)
     b2 = small_batch(prep, 8, budget=int(b1.nbr_mask.sum()) + 40)
     model = create_model(model_config("gisnet", **kw))
-    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b1, train=False)
+    v = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b1, train=False)
     np.testing.assert_allclose(model.apply(v, b1), model.apply(v, b2), rtol=1e-5, atol=1e-4)
 
 
@@ -197,7 +197,7 @@ def test_neighbour_dropout_hides_the_same_neighbours_wherever_the_batch_puts_the
                           nbr_mask=b.nbr_mask[perm])
     padded = small_batch(prep, 8, budget=len(b.nbr_mask) + 40)
     model = create_model(model_config("gisnet", nbr_dropout=0.5, dropout=0.0, fuse_norm="none"))
-    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    v = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     run = lambda x: model.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(7)})
     np.testing.assert_allclose(run(shuffled), run(b), rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(run(padded), run(b), rtol=1e-5, atol=1e-4)
@@ -236,7 +236,7 @@ def test_history_noise_is_drawn_per_vehicle_in_training_only(prepared):
     assert not np.allclose(d_t[np.asarray(b.nbr_scene)[0]], d_n[0])
     model = create_model(model_config("gisnet", hist_noise_ft=1.0, dropout=0.0, fuse_norm="none"))
     plain = create_model(model_config("gisnet", dropout=0.0, fuse_norm="none"))
-    v = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    v = jit_init(model, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     run = lambda m: m.apply(v, b, train=True, rngs={"dropout": jax.random.PRNGKey(7)})
     assert np.abs(run(model) - run(plain)).max() > 1e-3
     np.testing.assert_array_equal(model.apply(v, b), plain.apply(v, b))
@@ -267,7 +267,7 @@ def test_mirror_augmentation_predicts_each_scene_or_its_mirror_image_mirrored_ba
     kw = dict(dropout=0.0, fuse_norm="none", head="gaussian", maneuvers=maneuvers)
     aug = create_model(model_config("gisnet", augment="mirror", **kw))
     plain = create_model(model_config("gisnet", **kw))
-    v = plain.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
+    v = jit_init(plain, {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)}, b, train=False)
     rngs = {"dropout": jax.random.PRNGKey(7)}
     get = lambda out: (out["pred"], out["lat_logp"]) if maneuvers else (out, None)
     (p_aug, l_aug) = get(aug.apply(v, b, train=True, rngs=rngs))

@@ -9,7 +9,7 @@ import numpy as np
 import optax
 import pytest
 
-from conftest import same_budget_batches, small_batch, straight_and_resumed
+from conftest import jit_init, same_budget_batches, small_batch, straight_and_resumed
 from gisnet_jax.data.batching import lane_markings
 from gisnet_jax.models import create_model, model_config
 from gisnet_jax.sim import replay as R
@@ -145,7 +145,7 @@ def test_rollouts_are_deterministic_and_do_not_depend_on_the_batch(prepared, nam
     prep = prepared[0]
     a, b = small_batch(prep, 8), small_batch(prep, 8, offset=4)
     model = create_model(model_config(name))
-    variables = model.init(jax.random.PRNGKey(0), a)
+    variables = jit_init(model, jax.random.PRNGKey(0), a)
     apply = jax.jit(lambda v, x: model.apply(v, x, train=False))
     out1, out2, other = apply(variables, a), apply(variables, a), apply(variables, b)
     np.testing.assert_array_equal(np.asarray(out1["pred"]), np.asarray(out2["pred"]))
@@ -196,7 +196,7 @@ def test_the_predictor_rolls_the_policy_out_as_the_model_does(prepared):
     b = small_batch(prep, 8, moving=True)
     cfg = model_config("gail_gru")
     model = create_model(cfg)
-    variables = model.init(jax.random.PRNGKey(3), b)
+    variables = jit_init(model, jax.random.PRNGKey(3), b)
     n = int(b.nbr_mask.sum())
     # the predictor's neighbours have all 25 future points
     same = b._replace(sample_index=np.zeros_like(b.sample_index), fut_mask=np.ones_like(b.fut_mask),
