@@ -16,6 +16,12 @@ os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(tempfile.gettempdir()) / f"gisnet-jax-tests-xla-cache-{os.getuid()}"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# Most of a test's time is XLA compiling small programs that then run a few steps: LLVM's
+# optimisation level 1 instead of the default 2 compiles them faster (tests/test_models.py from
+# an empty cache: 286 against 328 s) and computes the same operations. The scripts the tests
+# start inherit it; a level already in XLA_FLAGS is kept.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 
 import jax  # noqa: E402
 
@@ -47,6 +53,13 @@ def prepared(synth_dir, tmp_path_factory):
 @pytest.fixture(autouse=True)
 def _cache_root(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("GISNET_CACHE", str(tmp_path_factory.getbasetemp() / "gisnet_cache"))
+
+
+def jit_init(model, rngs, *args, **kwargs):
+    """`model.init(rngs, *args, **kwargs)` as one compiled program: an eager init runs, and
+    from an empty compilation cache compiles, each of the forward pass's operations (12-17 s
+    for a model, against 2-5 s)."""
+    return jax.jit(lambda r, *a: model.init(r, *a, **kwargs))(rngs, *args)
 
 
 def small_batch(prep, n=8, budget=None, split="train", offset=0, moving=False):

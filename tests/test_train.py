@@ -63,7 +63,8 @@ def test_results_agree_with_rmse_by_hand(run_a):
     np.testing.assert_allclose(saved["rmse_m_components"]["along"], along, atol=1e-4)
     table = (wd / "rmse_table.md").read_text()
     row = next(line for line in table.splitlines() if "this run" in line)
-    assert [float(x) for x in re.findall(r"\| (\d+\.\d\d)", row)] == [round(v, 2) for v in by_hand]
+    # the saved figures to two decimals (a figure at a rounding boundary may round either way by hand)
+    np.testing.assert_allclose([float(x) for x in re.findall(r"\| (\d+\.\d\d)", row)], by_hand, atol=0.005 + 1e-4)
     assert "published" in table and "| GISNet | published" in table
 
 
@@ -622,7 +623,8 @@ def test_predictions_of_the_real_slices_test_split_are_the_predictors(tmp_path):
     wd, out = tmp_path / "run", tmp_path / "predictions.csv"
     run = lambda *args: subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=900)
     r = run("experiments.train_ngsim", "--data-dir", str(SHARED_NGSIM.parent), "--model", "cs_lstm", "--max-steps", "4",
-            "--batch-size", "16", "--eval-every", "2", "--eval-batches", "1", "--no-progress", "--workdir", str(wd))
+            "--batch-size", "16", "--eval-every", "2", "--eval-batches", "1", "--train.eval_batch_size", "256",
+            "--train.bn_batches", "1", "--no-progress", "--workdir", str(wd))
     assert r.returncode == 0, r.stderr
     r = run("experiments.predict", "--workdir", str(wd), "--split", "test", "--out", str(out), "--no-progress")
     assert r.returncode == 0, r.stderr
