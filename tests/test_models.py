@@ -325,12 +325,13 @@ def test_overfits_eight_scenes(name, prepared):
     assert final < 0.01 * first, (first, final)  # each model gets under 1e-3 of it
 
 
-@pytest.mark.parametrize("unroll", [1, True])
-def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, monkeypatch):
+@pytest.mark.parametrize("unroll, bwd_unroll", [(1, 1), (True, 2)])  # the tests' settings, then the defaults
+def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, bwd_unroll, monkeypatch):
     """The hand-written backward passes give the plain scan's values and gradients."""
     from gisnet_jax.models import lstm
 
     monkeypatch.setattr(lstm, "UNROLL", unroll)
+    monkeypatch.setattr(lstm, "BWD_UNROLL", bwd_unroll)
     rng = np.random.default_rng(0)
     normal = lambda *shape, s=1.0: jnp.asarray(rng.normal(size=shape).astype(np.float32) * s)
     xs, wx, wh, b = normal(16, 9, 5), normal(5, 32, s=0.5), normal(8, 32, s=0.3), normal(32, s=0.1)

@@ -456,6 +456,7 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
 @pytest.mark.slow
 def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(tmp_path):
     r = subprocess.run([sys.executable, "-m", "experiments.bench", "--steps", "2", "--prepare-files", "0", "--devices", "1",
+                        "--batch", "16", "--nbrs", "4",
                         "--also-train"],  # the fewest figures: each one starts its own process
                        capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
