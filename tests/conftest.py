@@ -21,8 +21,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # Most of a test's time is XLA compiling small programs that then run a few steps: LLVM's
 # optimisation level 1 instead of the default 2 compiles them faster (tests/test_models.py from
-# an empty cache: 286 against 328 s) and computes the same operations. The scripts the tests
-# start inherit it; a level already in XLA_FLAGS is kept.
+# an empty cache: 286 against 328 s) the same operations, whose float rounding may differ from
+# a default run's. The scripts the tests start inherit it; a level already in XLA_FLAGS is kept.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 

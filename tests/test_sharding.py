@@ -164,7 +164,7 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_a_lost_process_stops_the_other_and_a_restart_resumes(synth_dir, tmp_path):
     """Two training processes; one is killed after the first checkpoint. The other leaves
-    within 2 minutes (it takes the lost one as lost after --process-timeout / 4 = 10 s),
+    within 2 minutes (it takes the other as lost after --process-timeout / 4 = 10 s),
     non-zero, with one line saying what happened; the same two commands then resume from the
     checkpoint and finish."""
     import os

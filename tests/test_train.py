@@ -63,8 +63,8 @@ def test_results_agree_with_rmse_by_hand(run_a):
     np.testing.assert_allclose(saved["rmse_m_components"]["along"], along, atol=1e-4)
     table = (wd / "rmse_table.md").read_text()
     row = next(line for line in table.splitlines() if "this run" in line)
-    # the saved figures to two decimals (a figure at a rounding boundary may round either way by hand)
-    np.testing.assert_allclose([float(x) for x in re.findall(r"\| (\d+\.\d\d)", row)], by_hand, atol=0.005 + 1e-4)
+    # the saved figures (by hand to 1e-4, above) to two decimals
+    assert re.findall(r"\| (\d+\.\d\d)", row) == [f"{v:.2f}" for v in saved["rmse_m"]]
     assert "published" in table and "| GISNet | published" in table
 
 
