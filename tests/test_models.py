@@ -455,6 +455,25 @@ def test_a_zero_neighbour_fuse_init_starts_as_the_model_without_those_branches(n
     assert np.abs(np.asarray(model.apply(v1, b)) - np.asarray(model.apply(v1, moved))).max() > 1e-4
 
 
+@pytest.mark.parametrize("window", [(3, 3), (3, 1)])
+def test_the_grid_convolution_is_flax_conv(window):
+    """GridConv (the social net's convolutions as one matmul) draws the parameters that
+    nn.Conv draws and computes what it computes, forward and backward."""
+    import flax.linen as nn
+
+    from gisnet_jax.models.social import GridConv
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (4, 13, 3, 8))
+    ours, flax_conv = GridConv(5, window), nn.Conv(5, window, padding="VALID")
+    v = ours.init(jax.random.PRNGKey(1), x)
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), v, flax_conv.init(jax.random.PRNGKey(1), x)))
+    v = jax.tree.map(lambda a: a + 0.1, v)  # a bias other than zero
+    np.testing.assert_allclose(ours.apply(v, x), flax_conv.apply(v, x), rtol=1e-5, atol=1e-5)
+    loss = lambda conv: lambda v, x: (jnp.sin(conv.apply(v, x)) ** 2).sum()
+    got, want = jax.grad(loss(ours), (0, 1))(v, x), jax.grad(loss(flax_conv), (0, 1))(v, x)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5), got, want)
+
+
 def test_the_occupancy_social_conv_averages_each_window_over_its_vehicles():
     """--social-norm occupancy: each window of the first convolution is the mean, over its
     occupied cells, of what the CS-LSTM convolution sums, plus the bias; an empty window is

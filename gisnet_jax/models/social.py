@@ -18,7 +18,7 @@ from gisnet_jax.models.encoder import leaky_relu
 
 Array = jax.Array
 
-__all__ = ["social_grid", "ConvSocial", "PartialConv", "FCSocial", "NonLocalAttention"]
+__all__ = ["social_grid", "valid_conv", "ConvSocial", "GridConv", "PartialConv", "FCSocial", "NonLocalAttention"]
 
 GRID_ROWS, GRID_COLS = 13, 3
 
@@ -35,6 +35,24 @@ def social_grid(nbr_enc: Array, nbr_cell: Array, nbr_scene: Array, nbr_mask: Arr
     grid = grid.at[nbr_scene, nbr_cell].add(vals)  # cells hold at most one vehicle
     grid = grid[:n_scenes].reshape(n_scenes, GRID_COLS, GRID_ROWS, c)
     return jnp.transpose(grid, (0, 2, 1, 3))  # NHWC: rows as height, columns as width
+
+
+def valid_conv(x: Array, kernel: Array) -> Array:
+    """A VALID convolution of stride 1, x [B, H, W, C] (NHWC) by kernel [kh, kw, C, O] (HWIO),
+    as one matmul: every output position's window, its rows, columns and channels stacked in
+    the kernel's order, times the kernel as a [kh * kw * C, O] matrix. On the 13 x 3 grid
+    XLA:CPU's own convolution took about 3 times as long, forward and backward; the train step
+    and batch inference ran 9-17% faster so (2026-12-24, docs/history.md)."""
+    kh, kw, c, o = kernel.shape
+    oh, ow = x.shape[1] - kh + 1, x.shape[2] - kw + 1
+    windows = jnp.concatenate([x[:, i:i + oh, j:j + ow] for i in range(kh) for j in range(kw)], -1)
+    return windows @ kernel.reshape(kh * kw * c, o).astype(x.dtype)
+
+
+def _kernel_and_bias(module: nn.Module, window: tuple, in_features: int, features: int) -> tuple[Array, Array]:
+    """An `nn.Conv`'s parameters: the same names, initialisers, order and so the same draws."""
+    kernel = module.param("kernel", nn.initializers.lecun_normal(), window + (in_features, features))
+    return kernel, module.param("bias", nn.initializers.zeros_init(), (features,))
 
 
 class ConvSocial(nn.Module):
@@ -56,14 +74,27 @@ class ConvSocial(nn.Module):
     @nn.compact
     def __call__(self, grid: Array, occupied: Array | None = None) -> Array:
         if self.norm == "sum":
-            x = leaky_relu(nn.Conv(self.conv1, (3, 3), padding="VALID", name="conv3x3")(grid))  # 11 x 1
-            x = leaky_relu(nn.Conv(self.conv2, (3, 1), padding="VALID", name="conv3x1")(x))  # 9 x 1
+            x = leaky_relu(GridConv(self.conv1, (3, 3), name="conv3x3")(grid))  # 11 x 1
+            x = leaky_relu(GridConv(self.conv2, (3, 1), name="conv3x1")(x))  # 9 x 1
         else:
             x, valid = PartialConv(self.conv1, (3, 3), name="conv3x3")(grid, occupied)
             x, valid = PartialConv(self.conv2, (3, 1), name="conv3x1")(leaky_relu(x) * valid, valid)
             x = leaky_relu(x) * valid
         x = nn.max_pool(x, (2, 1), strides=(2, 1), padding=((1, 1), (0, 0)))  # 5 x 1
         return x.reshape(x.shape[0], -1)
+
+
+class GridConv(nn.Module):
+    """`nn.Conv(features, window, padding="VALID")`, its parameters and their draws the same,
+    computed by `valid_conv`."""
+
+    features: int
+    window: tuple
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        kernel, bias = _kernel_and_bias(self, self.window, x.shape[-1], self.features)
+        return valid_conv(x, kernel) + bias
 
 
 class PartialConv(nn.Module):
@@ -76,12 +107,9 @@ class PartialConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, valid: Array) -> tuple[Array, Array]:
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), self.window + (x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        conv = lambda a, k: jax.lax.conv_general_dilated(a, k, (1, 1), "VALID",
-                                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        count = conv(valid, jnp.ones(self.window + (1, 1), valid.dtype))
-        return conv(x, kernel.astype(x.dtype)) / jnp.maximum(count, 1.0) + bias, (count > 0).astype(x.dtype)
+        kernel, bias = _kernel_and_bias(self, self.window, x.shape[-1], self.features)
+        count = valid_conv(valid, jnp.ones(self.window + (1, 1), valid.dtype))
+        return valid_conv(x, kernel) / jnp.maximum(count, 1.0) + bias, (count > 0).astype(x.dtype)
 
 
 class FCSocial(nn.Module):
