@@ -124,9 +124,15 @@ def shape_batch() -> Batch:
 
 
 def state_like(model, config: Config, example_batch=None):
-    """A fresh TrainState of the run's model and optimiser: the restore target of its checkpoints."""
-    return init_state(model, make_optimizer(config.train), shape_batch() if example_batch is None else example_batch,
-                      config.train.seed, config.train.ema)
+    """The restore target of the run's checkpoints: the shapes and dtypes of a fresh TrainState
+    of its model and optimiser, on the default device, traced and never computed (computing it
+    compiled and ran the model's initialisation, about 5 s of every run loaded from an empty
+    compilation cache)."""
+    batch = shape_batch() if example_batch is None else example_batch
+    shapes = jax.eval_shape(lambda: init_state(model, make_optimizer(config.train), batch, config.train.seed,
+                                               config.train.ema))
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), shapes)
 
 
 def restore_variables(workdir: Path, model, config: Config, example_batch=None, which: str = "best"):
