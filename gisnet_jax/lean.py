@@ -34,6 +34,7 @@ from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, T_FUT, T_HIST
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.encoder import leaky_relu
 from gisnet_jax.models.gisnet import CV_OUTPUTS, decoder_future, encoder_input
+from gisnet_jax.models.social import valid_conv
 
 __all__ = ["LeanScene", "lean_unsupported"]
 
@@ -115,24 +116,22 @@ def _encode(params, inp):
 
 
 def _social(params, norm: str, enc, in_grid, cell):
-    """x_social [1, 80] of one scene: the 13 x 3 grid as a one-hot product, the two
-    convolutions as products with their windows' rows stacked, the (2, 1) max-pool."""
+    """x_social [1, 80] of one scene: the 13 x 3 grid as a one-hot product, the model's two
+    convolutions (`valid_conv`), the (2, 1) max-pool."""
     onehot = ((cell[:, None] == jnp.arange(N_CELLS)) & in_grid[:, None]).astype(enc.dtype)  # [N, 39]
-    rows = lambda a: jnp.swapaxes(a.reshape(3, 13, -1), 0, 1).reshape(13, -1)  # [13, 3 * C]: row, column, channel
-    grid, occupied = rows(onehot.T @ enc), rows(onehot.sum(0)[:, None])
-    windows = lambda a, k: jnp.concatenate([a[i:a.shape[0] - k + 1 + i] for i in range(k)], -1)
+    nhwc = lambda a: jnp.swapaxes(a.reshape(3, 13, -1), 0, 1)[None]  # [1, 13, 3, C]: row, lane, channel
+    grid, occupied = nhwc(onehot.T @ enc), nhwc(onehot.sum(0)[:, None])
     (k1, b1), (k2, b2) = params
-    x = windows(grid, 3) @ k1.reshape(-1, k1.shape[-1])  # [11, 64]
     if norm == "sum":
-        x = leaky_relu(x + b1)
-        x = leaky_relu(windows(x, 3) @ k2.reshape(-1, k2.shape[-1]) + b2)  # [9, 16]
-    else:  # partial convolutions: each window's sum over its occupied cells (valid rows)
-        count = windows(occupied, 3).sum(-1, keepdims=True)
-        valid = (count > 0).astype(x.dtype)
-        x = leaky_relu(x / jnp.maximum(count, 1.0) + b1) * valid
-        count = windows(valid, 3).sum(-1, keepdims=True)
-        x = windows(x, 3) @ k2.reshape(-1, k2.shape[-1]) / jnp.maximum(count, 1.0) + b2
-        x = leaky_relu(x) * (count > 0).astype(x.dtype)
+        x = leaky_relu(valid_conv(grid, k1) + b1)  # [1, 11, 1, 64]
+        x = leaky_relu(valid_conv(x, k2) + b2)  # [1, 9, 1, 16]
+    else:  # partial convolutions (`PartialConv`): each window's sum over its occupied cells
+        count = valid_conv(occupied, jnp.ones((3, 3, 1, 1), grid.dtype))
+        valid = (count > 0).astype(grid.dtype)
+        x = leaky_relu(valid_conv(grid, k1) / jnp.maximum(count, 1.0) + b1) * valid
+        count = valid_conv(valid, jnp.ones((3, 1, 1, 1), grid.dtype))
+        x = leaky_relu(valid_conv(x, k2) / jnp.maximum(count, 1.0) + b2) * (count > 0).astype(x.dtype)
+    x = x.reshape(-1, x.shape[-1])  # [9, 16]
     pad = jnp.full((1, x.shape[1]), -jnp.inf, x.dtype)  # windows (pad, 0), (1, 2), ..., (7, 8)
     x = jnp.concatenate([pad, x]).reshape(-1, 2, x.shape[1]).max(1)  # [5, 16]
     return x.reshape(1, -1)
