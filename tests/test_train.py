@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import SHARED_NGSIM, small_batch
+from experiments.bench import REFERENCE
 from gisnet_jax.inference import PredictorInputError, load_predictor
 from gisnet_jax.errors import ConfigMismatchError, TrainingDivergedError
 from gisnet_jax.config import Config, make_config
@@ -453,6 +454,11 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     assert f"resuming from step {step} " in r.stdout and (wd / "results.json").exists()
 
 
+# run_reference looks for the reference script before it starts the interpreter it is given
+needs_reference = pytest.mark.skipif(not REFERENCE.exists(), reason=f"{REFERENCE} (the PyTorch reference, beside the "
+                                     "project in shared/bench) is not there")
+
+
 @pytest.mark.slow
 def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(tmp_path):
     r = subprocess.run([sys.executable, "-m", "experiments.bench", "--steps", "2", "--prepare-files", "0", "--devices", "1",
@@ -469,6 +475,7 @@ def test_bench_writes_bench_json_by_default_and_says_the_reference_was_skipped(t
     assert figures["infer_samples_per_s_b1024"] > 0 and figures["infer_devices_b1024"] == 1  # --devices 1
 
 
+@needs_reference
 def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
     import argparse
 
@@ -480,6 +487,7 @@ def test_bench_says_why_the_reference_could_not_run(tmp_path, capsys):
     assert len(out) == 1 and out[0].startswith("reference skipped: ") and "could not run it" in out[0], out
 
 
+@needs_reference
 def test_bench_runs_the_reference_eager_and_compiled_and_divides_by_each(tmp_path):
     import argparse
 
