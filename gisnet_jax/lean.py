@@ -34,7 +34,7 @@ from gisnet_jax.data.protocol import AHEAD_CELL, N_CELLS, T_FUT, T_HIST
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.encoder import leaky_relu
 from gisnet_jax.models.gisnet import CV_OUTPUTS, decoder_future, encoder_input
-from gisnet_jax.models.social import valid_conv
+from gisnet_jax.models.social import partial_conv, valid_conv
 
 __all__ = ["LeanScene", "lean_unsupported"]
 
@@ -125,12 +125,10 @@ def _social(params, norm: str, enc, in_grid, cell):
     if norm == "sum":
         x = leaky_relu(valid_conv(grid, k1) + b1)  # [1, 11, 1, 64]
         x = leaky_relu(valid_conv(x, k2) + b2)  # [1, 9, 1, 16]
-    else:  # partial convolutions (`PartialConv`): each window's sum over its occupied cells
-        count = valid_conv(occupied, jnp.ones((3, 3, 1, 1), grid.dtype))
-        valid = (count > 0).astype(grid.dtype)
-        x = leaky_relu(valid_conv(grid, k1) / jnp.maximum(count, 1.0) + b1) * valid
-        count = valid_conv(valid, jnp.ones((3, 1, 1, 1), grid.dtype))
-        x = leaky_relu(valid_conv(x, k2) / jnp.maximum(count, 1.0) + b2) * (count > 0).astype(x.dtype)
+    else:  # partial convolutions, as ConvSocial chains them
+        x, valid = partial_conv(grid, occupied, k1, b1)
+        x, valid = partial_conv(leaky_relu(x) * valid, valid, k2, b2)
+        x = leaky_relu(x) * valid
     x = x.reshape(-1, x.shape[-1])  # [9, 16]
     pad = jnp.full((1, x.shape[1]), -jnp.inf, x.dtype)  # windows (pad, 0), (1, 2), ..., (7, 8)
     x = jnp.concatenate([pad, x]).reshape(-1, 2, x.shape[1]).max(1)  # [5, 16]

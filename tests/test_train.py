@@ -17,6 +17,10 @@ from gisnet_jax.errors import ConfigMismatchError, TrainingDivergedError
 from gisnet_jax.config import Config, make_config
 from gisnet_jax.training import evaluate_workdir, train_and_evaluate
 
+# run_reference looks for the reference script before it starts the interpreter it is given
+needs_reference = pytest.mark.skipif(not REFERENCE.exists(), reason=f"{REFERENCE} (the PyTorch reference, beside the "
+                                     "project in shared/bench) is not there")
+
 
 def tiny(synth_dir, **kw):
     base = dict(model="gisnet", data_dir=str(synth_dir), batch_size=16, max_steps=30, eval_every=10,
@@ -452,11 +456,6 @@ def test_ctrl_c_exits_cleanly_and_the_same_command_resumes(synth_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "experiments.train_ngsim", *args], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert f"resuming from step {step} " in r.stdout and (wd / "results.json").exists()
-
-
-# run_reference looks for the reference script before it starts the interpreter it is given
-needs_reference = pytest.mark.skipif(not REFERENCE.exists(), reason=f"{REFERENCE} (the PyTorch reference, beside the "
-                                     "project in shared/bench) is not there")
 
 
 @pytest.mark.slow

@@ -18,7 +18,7 @@ from gisnet_jax.models.encoder import leaky_relu
 
 Array = jax.Array
 
-__all__ = ["social_grid", "valid_conv", "ConvSocial", "GridConv", "PartialConv", "FCSocial", "NonLocalAttention"]
+__all__ = ["social_grid", "valid_conv", "partial_conv", "ConvSocial", "GridConv", "PartialConv", "FCSocial", "NonLocalAttention"]
 
 GRID_ROWS, GRID_COLS = 13, 3
 
@@ -47,6 +47,13 @@ def valid_conv(x: Array, kernel: Array) -> Array:
     oh, ow = x.shape[1] - kh + 1, x.shape[2] - kw + 1
     windows = jnp.concatenate([x[:, i:i + oh, j:j + ow] for i in range(kh) for j in range(kw)], -1)
     return windows @ kernel.reshape(kh * kw * c, o).astype(x.dtype)
+
+
+def partial_conv(x: Array, valid: Array, kernel: Array, bias: Array) -> tuple[Array, Array]:
+    """`PartialConv` on its parameters: (`valid_conv` of x over the number of valid inputs of
+    each window, plus the bias; 1 where a window has a valid input)."""
+    count = valid_conv(valid, jnp.ones(kernel.shape[:2] + (1, 1), valid.dtype))
+    return valid_conv(x, kernel) / jnp.maximum(count, 1.0) + bias, (count > 0).astype(x.dtype)
 
 
 def _kernel_and_bias(module: nn.Module, window: tuple, in_features: int, features: int) -> tuple[Array, Array]:
@@ -107,9 +114,7 @@ class PartialConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array, valid: Array) -> tuple[Array, Array]:
-        kernel, bias = _kernel_and_bias(self, self.window, x.shape[-1], self.features)
-        count = valid_conv(valid, jnp.ones(self.window + (1, 1), valid.dtype))
-        return valid_conv(x, kernel) / jnp.maximum(count, 1.0) + bias, (count > 0).astype(x.dtype)
+        return partial_conv(x, valid, *_kernel_and_bias(self, self.window, x.shape[-1], self.features))
 
 
 class FCSocial(nn.Module):
