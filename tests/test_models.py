@@ -342,6 +342,17 @@ def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, bwd_unroll, monkeyp
     for a, r in zip(got[1], want[1]):
         np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-6)
 
+    # two groups in one recurrence (the targets' and the neighbours' encoders): each as alone
+    groups = ((xs, wx, wh, b), (normal(16, 4, 3), normal(3, 16, s=0.5), normal(4, 16, s=0.3), normal(16, s=0.1)))
+    ws = (w, normal(4, 4))
+    got = jax.jit(jax.value_and_grad(lambda g: sum(jnp.sum(h * v) for h, v in zip(lstm.lstm_final_groups(g), ws))))(
+        groups)
+    want = jax.value_and_grad(lambda g: sum(jnp.sum(h * v) for h, v in zip(
+        lstm.lstm_final_groups_reference(g), ws)))(groups)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-5)
+    for a, r in zip(jax.tree.leaves(got[1]), jax.tree.leaves(want[1])):
+        np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-6)
+
     ge, whd, wd = normal(7, 24, s=0.5), normal(6, 24, s=0.3), normal(25, 7, 6)
     got = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_repeat(*a, 25) * wd), argnums=(0, 1)))(ge, whd)
     want = jax.value_and_grad(lambda *a: jnp.sum(lstm.lstm_repeat_reference(*a, 25) * wd), argnums=(0, 1))(ge, whd)
@@ -370,6 +381,7 @@ def test_optimised_model_equals_the_plain_autodiff_model(name, prepared, monkeyp
 
     (loss, grads), pred = run()
     monkeypatch.setattr(encoder, "lstm_final", lstm.lstm_final_reference)
+    monkeypatch.setattr(encoder, "lstm_final_groups", lstm.lstm_final_groups_reference)
     monkeypatch.setattr(decoder, "lstm_repeat", lstm.lstm_repeat_reference)
     (loss_ref, grads_ref), pred_ref = run()
     np.testing.assert_allclose(loss, loss_ref, rtol=1e-4)

@@ -3,7 +3,9 @@
 The LSTM (`gisnet_jax.models.lstm.lstm_final`) runs over a flat set of vehicles (the paper's
 shared encoder: targets and the neighbour budget of a batch together; by default the
 neighbours have an encoder of their own, a second instance), so the work is proportional to
-the real neighbour count, not to 39 cells per scene.
+the real neighbour count, not to 39 cells per scene. `encode_together` runs several encoders
+in one recurrence (`lstm_final_groups`): the targets' and the neighbours' encoders step
+together instead of in two loops.
 """
 
 from __future__ import annotations
@@ -12,11 +14,11 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from gisnet_jax.models.lstm import lstm_final
+from gisnet_jax.models.lstm import lstm_final, lstm_final_groups
 
 Array = jax.Array
 
-__all__ = ["LSTM", "DenseParams", "TrajectoryEncoder", "leaky_relu"]
+__all__ = ["LSTM", "DenseParams", "TrajectoryEncoder", "encode_together", "leaky_relu"]
 
 
 def leaky_relu(x: Array) -> Array:
@@ -28,13 +30,16 @@ class LSTM(nn.Module):
 
     hidden: int
 
-    @nn.compact
     def __call__(self, xs: Array) -> Array:
         """xs: time-major inputs [T, V, F] -> final hidden state [V, H]."""
+        return lstm_final(xs, *self.weights(xs.shape[-1], xs.dtype))
+
+    @nn.compact
+    def weights(self, in_features: int, dtype) -> tuple[Array, Array, Array]:
+        """(input kernel [F, 4H], recurrent kernel [H, 4H], bias [4H])."""
         h4 = 4 * self.hidden
-        wx, b = DenseParams(h4, name="input")(xs.shape[-1], xs.dtype)
-        wh = self.param("recurrent", nn.initializers.orthogonal(), (self.hidden, h4), xs.dtype)
-        return lstm_final(xs, wx, wh, b)
+        wx, b = DenseParams(h4, name="input")(in_features, dtype)
+        return wx, self.param("recurrent", nn.initializers.orthogonal(), (self.hidden, h4), dtype), b
 
 
 class DenseParams(nn.Module):
@@ -59,8 +64,20 @@ class TrajectoryEncoder(nn.Module):
     emb_dim: int = 32
     enc_dim: int = 64
 
-    @nn.compact
     def __call__(self, hist: Array) -> Array:
-        # time-major from the start: transposing the 2-wide input is cheaper than the embedding
+        return lstm_final(*self.lstm_inputs(hist))
+
+    @nn.compact
+    def lstm_inputs(self, hist: Array) -> tuple[Array, Array, Array, Array]:
+        """The LSTM's arguments (embedded inputs [T, V, emb], its kernels and bias), as
+        `lstm_final` and `lstm_final_groups` take them."""
+        # time-major from the start: transposing the narrow input is cheaper than the embedding
         e = leaky_relu(nn.Dense(self.emb_dim, name="embed")(jnp.swapaxes(hist, 0, 1)))
-        return LSTM(self.enc_dim, name="lstm")(e)
+        wx, wh, b = LSTM(self.enc_dim, name="lstm").weights(e.shape[-1], e.dtype)
+        return e, wx, wh, b
+
+
+def encode_together(*pairs: tuple[TrajectoryEncoder, Array]) -> tuple[Array, ...]:
+    """(encoder, histories) pairs -> each encoder's encodings, the same as `encoder(hist)`
+    one by one, from one recurrence over them all."""
+    return lstm_final_groups(tuple(encoder.lstm_inputs(hist) for encoder, hist in pairs))

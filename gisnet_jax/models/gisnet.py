@@ -23,7 +23,7 @@ import flax.linen as nn
 from gisnet_jax.config import ModelConfig
 from gisnet_jax.models.cv import ConstantVelocityKF
 from gisnet_jax.models.decoder import Decoder
-from gisnet_jax.models.encoder import TrajectoryEncoder, leaky_relu
+from gisnet_jax.models.encoder import TrajectoryEncoder, encode_together, leaky_relu
 from gisnet_jax.models.graph import GCN, N_CELLS
 from gisnet_jax.models.layers import MaskedBatchNorm, SlotDropout
 from gisnet_jax.models.social import GRID_COLS, GRID_ROWS, ConvSocial, FCSocial, NonLocalAttention, social_grid
@@ -118,12 +118,12 @@ def encode(cfg: ModelConfig, batch, scale: Array):
     if cfg.nbr_encoder == "shared":  # one pass of the shared LSTM over targets and the neighbour budget together
         enc = encoder(inp)
         return enc[:b], enc[b:], enc[:b]
-    target_enc = encoder(inp[:b])
     nbr_encoder = TrajectoryEncoder(cfg.emb_dim, cfg.enc_dim, name="nbr_encoder")
     if cfg.gcn_target_encoder == "neighbour":  # the targets' graph nodes in the same pass
-        enc = nbr_encoder(inp)
+        target_enc, enc = encode_together((encoder, inp[:b]), (nbr_encoder, inp))
         return target_enc, enc[b:], enc[:b]
-    return target_enc, nbr_encoder(inp[b:]), target_enc
+    target_enc, nbr_enc = encode_together((encoder, inp[:b]), (nbr_encoder, inp[b:]))
+    return target_enc, nbr_enc, target_enc
 
 
 def social(cfg: ModelConfig, batch, target_enc: Array, nbr_enc: Array | None) -> list:

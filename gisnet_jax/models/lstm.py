@@ -3,7 +3,7 @@
 Two shapes of recurrence occur in the models:
 
 * `lstm_final`: the encoder. Raw inputs xs [T, V, F] (every vehicle of a batch), only the
-  final hidden state is used.
+  final hidden state is used; `lstm_final_groups` steps several such encoders in one loop.
 * `lstm_repeat`: the decoder. The same input gates at every step (the fused encoding's
   projection), every hidden state is used.
 
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 Array = jax.Array
 
-__all__ = ["lstm_step", "lstm_final", "lstm_repeat", "lstm_final_reference", "lstm_repeat_reference", "UNROLL", "TRAIN_UNROLL"]
+__all__ = ["lstm_step", "lstm_final", "lstm_final_groups", "lstm_repeat", "lstm_final_reference", "lstm_final_groups_reference", "lstm_repeat_reference", "UNROLL", "TRAIN_UNROLL"]
 
 
 def _unroll_setting():
@@ -92,44 +92,60 @@ def lstm_step(carry, gx_t, wh):
 
 # -- encoder: raw inputs, final state ---------------------------------------------------------
 
-@jax.custom_vjp
 def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
     """xs [T, V, F], input kernel wx [F, 4H], recurrent kernel wh [H, 4H], bias b [4H] -> the
     final hidden state [V, H], from zero initial states."""
-    return _final_fwd(xs, wx, wh, b)[0]
+    return lstm_final_groups(((xs, wx, wh, b),))[0]
 
 
-def _final_fwd(xs, wx, wh, b, grad=False):
-    w = jnp.concatenate([wx, wh])
-    h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
+@jax.custom_vjp
+def lstm_final_groups(groups):
+    """Independent LSTMs over the same T steps, advanced together: `groups` a tuple of
+    (xs, wx, wh, b) as `lstm_final` takes them -> a tuple of their final hidden states.
 
-    def step(carry, x):
-        h, c = carry
-        _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
-        return (h_new, c_new), (h, c)  # the state each step starts from, for the backward pass
+    One loop serves them all, so a small group (the targets' encoder beside the neighbours')
+    adds its arithmetic to each step but not a loop of its own: 16 small steps forward and back
+    cost XLA:CPU more in fixed per-operation time than in work."""
+    return _final_fwd(groups)[0]
 
-    (h, _), (h_prev, c_prev) = jax.lax.scan(step, (h0, h0), xs, unroll=_unroll(grad))
-    return h, (xs, w, b, h_prev, c_prev)
+
+def _final_fwd(groups, grad=False):
+    ws = tuple(jnp.concatenate([wx, wh]) for _, wx, wh, _ in groups)
+    bs = tuple(b for *_, b in groups)
+    xss = tuple(xs for xs, *_ in groups)
+    zeros = tuple(jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype) for xs, _, wh, _ in groups)
+
+    def step(carry, xs):
+        new = []
+        for (h, c), x, w, b in zip(carry, xs, ws, bs):
+            _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
+            new.append((h_new, c_new))
+        return tuple(new), carry  # the states each step starts from, for the backward pass
+
+    final, states = jax.lax.scan(step, tuple((z, z) for z in zeros), xss, unroll=_unroll(grad))
+    return tuple(h for h, _ in final), (xss, ws, bs, states)
 
 
 def _final_bwd(saved, dh_last):
-    xs, w, b, h_prev, c_prev = saved
-    f = xs.shape[-1]
+    xss, ws, bs, states = saved
 
     def step(carry, inp):
-        dh, dc, dw, db = carry
-        x, hp, cp = inp
-        xh = jnp.concatenate([x, hp], -1)
-        dz, dc = _gate_grad(xh @ w + b, cp, dh, dc)
-        dxh = dz @ w.T
-        return (dxh[:, f:], dc, dw + xh.T @ dz, db + dz.sum(0)), dxh[:, :f]
+        new, dxs = [], []
+        for (dh, dc, dw, db), x, (hp, cp), w, b in zip(carry, *inp, ws, bs):
+            xh = jnp.concatenate([x, hp], -1)
+            dz, dc = _gate_grad(xh @ w + b, cp, dh, dc)
+            dxh = dz @ w.T
+            new.append((dxh[:, x.shape[-1]:], dc, dw + xh.T @ dz, db + dz.sum(0)))
+            dxs.append(dxh[:, :x.shape[-1]])
+        return tuple(new), tuple(dxs)
 
-    init = (dh_last, jnp.zeros_like(dh_last), jnp.zeros_like(w), jnp.zeros_like(b))
-    (_, _, dw, db), dxs = jax.lax.scan(step, init, (xs, h_prev, c_prev), reverse=True, unroll=BWD_UNROLL)
-    return dxs, dw[:f], dw[f:], db
+    init = tuple((dh, jnp.zeros_like(dh), jnp.zeros_like(w), jnp.zeros_like(b)) for dh, w, b in zip(dh_last, ws, bs))
+    final, dxss = jax.lax.scan(step, init, (xss, states), reverse=True, unroll=BWD_UNROLL)
+    return (tuple((dxs, dw[:xs.shape[-1]], dw[xs.shape[-1]:], db)
+                  for (_, _, dw, db), dxs, xs in zip(final, dxss, xss)),)
 
 
-lstm_final.defvjp(functools.partial(_final_fwd, grad=True), _final_bwd)
+lstm_final_groups.defvjp(functools.partial(_final_fwd, grad=True), _final_bwd)
 
 
 def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
@@ -137,6 +153,11 @@ def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
     h0 = jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype)
     (h, _), _ = jax.lax.scan(lambda carry, x: lstm_step(carry, x @ wx + b, wh), (h0, h0), xs)
     return h
+
+
+def lstm_final_groups_reference(groups):
+    """`lstm_final_groups` as one plain scan per group, differentiated by JAX."""
+    return tuple(lstm_final_reference(*g) for g in groups)
 
 
 # -- decoder: one input repeated, every state -------------------------------------------------
