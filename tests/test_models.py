@@ -342,8 +342,11 @@ def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, bwd_unroll, monkeyp
     for a, r in zip(got[1], want[1]):
         np.testing.assert_allclose(a, r, rtol=1e-4, atol=1e-6)
 
-    # two groups in one recurrence (the targets' and the neighbours' encoders): each as alone
-    groups = ((xs, wx, wh, b), (normal(16, 4, 3), normal(3, 16, s=0.5), normal(4, 16, s=0.3), normal(16, s=0.1)))
+    # groups in one recurrence (the targets' and the neighbours' encoders), one of them with
+    # the encoders' embedding inside the loop: each as its own plain scan after the embedding
+    groups = ((xs, None, wx, wh, b),
+              (normal(16, 4, 3), (normal(3, 6), normal(6, s=0.5)), normal(6, 16, s=0.5), normal(4, 16, s=0.3),
+               normal(16, s=0.1)))
     ws = (w, normal(4, 4))
     got = jax.jit(jax.value_and_grad(lambda g: sum(jnp.sum(h * v) for h, v in zip(lstm.lstm_final_groups(g), ws))))(
         groups)

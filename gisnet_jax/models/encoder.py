@@ -14,15 +14,11 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from gisnet_jax.models.lstm import lstm_final, lstm_final_groups
+from gisnet_jax.models.lstm import leaky_relu, lstm_final, lstm_final_groups
 
 Array = jax.Array
 
 __all__ = ["LSTM", "DenseParams", "TrajectoryEncoder", "encode_together", "leaky_relu"]
-
-
-def leaky_relu(x: Array) -> Array:
-    return nn.leaky_relu(x, 0.1)
 
 
 class LSTM(nn.Module):
@@ -55,7 +51,9 @@ class DenseParams(nn.Module):
 
 
 class TrajectoryEncoder(nn.Module):
-    """Embeds (x, y) per step (Dense + LeakyReLU), then encodes with the LSTM.
+    """Embeds (x, y) per step (Dense + LeakyReLU), then encodes with the LSTM; the embedding
+    is formed step by step inside the recurrence (`lstm_final_groups`), its parameters those
+    of an `nn.Dense` named "embed".
 
     Input: histories [V, 16, 2] in feet relative to the target's position at t.
     Output: encodings [V, enc_dim].
@@ -65,16 +63,15 @@ class TrajectoryEncoder(nn.Module):
     enc_dim: int = 64
 
     def __call__(self, hist: Array) -> Array:
-        return lstm_final(*self.lstm_inputs(hist))
+        return encode_together((self, hist))[0]
 
     @nn.compact
-    def lstm_inputs(self, hist: Array) -> tuple[Array, Array, Array, Array]:
-        """The LSTM's arguments (embedded inputs [T, V, emb], its kernels and bias), as
-        `lstm_final` and `lstm_final_groups` take them."""
-        # time-major from the start: transposing the narrow input is cheaper than the embedding
-        e = leaky_relu(nn.Dense(self.emb_dim, name="embed")(jnp.swapaxes(hist, 0, 1)))
-        wx, wh, b = LSTM(self.enc_dim, name="lstm").weights(e.shape[-1], e.dtype)
-        return e, wx, wh, b
+    def lstm_inputs(self, hist: Array) -> tuple:
+        """The recurrence's group (`lstm_final_groups`): the time-major raw points, the
+        embedding's kernel and bias, the LSTM's kernels and bias."""
+        xs = jnp.swapaxes(hist, 0, 1)
+        embed = DenseParams(self.emb_dim, name="embed")(xs.shape[-1], xs.dtype)
+        return (xs, embed) + LSTM(self.enc_dim, name="lstm").weights(self.emb_dim, xs.dtype)
 
 
 def encode_together(*pairs: tuple[TrajectoryEncoder, Array]) -> tuple[Array, ...]:

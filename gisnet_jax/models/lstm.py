@@ -3,7 +3,8 @@
 Two shapes of recurrence occur in the models:
 
 * `lstm_final`: the encoder. Raw inputs xs [T, V, F] (every vehicle of a batch), only the
-  final hidden state is used; `lstm_final_groups` steps several such encoders in one loop.
+  final hidden state is used; `lstm_final_groups` steps several such encoders in one loop,
+  each with its per-point embedding (Dense + LeakyReLU) formed inside it.
 * `lstm_repeat`: the decoder. The same input gates at every step (the fused encoding's
   projection), every hidden state is used.
 
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 
 Array = jax.Array
 
-__all__ = ["lstm_step", "lstm_final", "lstm_final_groups", "lstm_repeat", "lstm_final_reference", "lstm_final_groups_reference", "lstm_repeat_reference", "UNROLL", "TRAIN_UNROLL"]
+__all__ = ["leaky_relu", "lstm_step", "lstm_final", "lstm_final_groups", "lstm_repeat", "lstm_final_reference", "lstm_final_groups_reference", "lstm_repeat_reference", "UNROLL", "TRAIN_UNROLL"]
 
 
 def _unroll_setting():
@@ -92,57 +93,88 @@ def lstm_step(carry, gx_t, wh):
 
 # -- encoder: raw inputs, final state ---------------------------------------------------------
 
+def leaky_relu(x: Array) -> Array:
+    """The models' LeakyReLU (slope 0.1), also the encoders' embedding inside the recurrence."""
+    return jnp.where(x >= 0, x, 0.1 * x)
+
+
 def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
     """xs [T, V, F], input kernel wx [F, 4H], recurrent kernel wh [H, 4H], bias b [4H] -> the
     final hidden state [V, H], from zero initial states."""
-    return lstm_final_groups(((xs, wx, wh, b),))[0]
+    return lstm_final_groups(((xs, None, wx, wh, b),))[0]
 
 
 @jax.custom_vjp
 def lstm_final_groups(groups):
     """Independent LSTMs over the same T steps, advanced together: `groups` a tuple of
-    (xs, wx, wh, b) as `lstm_final` takes them -> a tuple of their final hidden states.
+    (xs [T, V, F], embed, wx, wh, b) -> a tuple of their final hidden states [V, H].
 
-    One loop serves them all, so a small group (the targets' encoder beside the neighbours')
-    adds its arithmetic to each step but not a loop of its own: 16 small steps forward and back
-    cost XLA:CPU more in fixed per-operation time than in work."""
+    `embed` None: xs are the LSTM's inputs, as `lstm_final` takes them. `embed` (kernel
+    [F, E], bias [E]), the encoders' per-point embedding: the inputs are leaky_relu(xs @ kernel
+    + bias), formed step by step inside the loop from the narrow raw points, so that neither
+    the embedded inputs [T, V, E] nor their gradient is ever stored (and `wx` is [E, 4H]).
+
+    One loop serves every group, so a small group (the targets' encoder beside the
+    neighbours') adds its arithmetic to each step but not a loop of its own: 16 small steps
+    forward and back cost XLA:CPU more in fixed per-operation time than in work."""
     return _final_fwd(groups)[0]
 
 
+def _embedded(x, embed):
+    """A step's LSTM inputs from its raw points x [V, F], and the embedding's pre-activation
+    (None without one). F is a handful (positions, displacements): a sum of F broadcast
+    products, which XLA fuses with the concatenation that follows, where a dot would be an
+    operation of its own per step."""
+    if embed is None:
+        return x, None
+    kernel, bias = embed
+    pre = functools.reduce(lambda a, f: a + x[:, f:f + 1] * kernel[f], range(x.shape[-1]), bias)
+    return leaky_relu(pre), pre
+
+
 def _final_fwd(groups, grad=False):
-    ws = tuple(jnp.concatenate([wx, wh]) for _, wx, wh, _ in groups)
-    bs = tuple(b for *_, b in groups)
-    xss = tuple(xs for xs, *_ in groups)
-    zeros = tuple(jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype) for xs, _, wh, _ in groups)
+    ws = tuple(jnp.concatenate([wx, wh]) for _, _, wx, wh, _ in groups)
+    xss = tuple(g[0] for g in groups)
+    zeros = tuple(jnp.zeros((xs.shape[1], wh.shape[0]), xs.dtype) for xs, _, _, wh, _ in groups)
 
     def step(carry, xs):
         new = []
-        for (h, c), x, w, b in zip(carry, xs, ws, bs):
-            _, c_new, h_new = _cell(jnp.concatenate([x, h], -1) @ w + b, c)
+        for (h, c), x, (_, embed, _, _, b), w in zip(carry, xs, groups, ws):
+            _, c_new, h_new = _cell(jnp.concatenate([_embedded(x, embed)[0], h], -1) @ w + b, c)
             new.append((h_new, c_new))
         return tuple(new), carry  # the states each step starts from, for the backward pass
 
     final, states = jax.lax.scan(step, tuple((z, z) for z in zeros), xss, unroll=_unroll(grad))
-    return tuple(h for h, _ in final), (xss, ws, bs, states)
+    return tuple(h for h, _ in final), (groups, ws, states)
 
 
 def _final_bwd(saved, dh_last):
-    xss, ws, bs, states = saved
+    groups, ws, states = saved
 
     def step(carry, inp):
         new, dxs = [], []
-        for (dh, dc, dw, db), x, (hp, cp), w, b in zip(carry, *inp, ws, bs):
-            xh = jnp.concatenate([x, hp], -1)
+        for (dh, dc, dw, db, dembed), x, (hp, cp), (_, embed, _, _, b), w in zip(carry, *inp, groups, ws):
+            e, pre = _embedded(x, embed)
+            xh = jnp.concatenate([e, hp], -1)
             dz, dc = _gate_grad(xh @ w + b, cp, dh, dc)
             dxh = dz @ w.T
-            new.append((dxh[:, x.shape[-1]:], dc, dw + xh.T @ dz, db + dz.sum(0)))
-            dxs.append(dxh[:, :x.shape[-1]])
+            de = dxh[:, :e.shape[-1]]
+            if embed is not None:  # through the LeakyReLU and the embedding's affine map
+                de = jnp.where(pre >= 0, de, 0.1 * de)
+                dembed = (dembed[0] + x.T @ de, dembed[1] + de.sum(0))
+                de = de @ embed[0].T
+            new.append((dxh[:, e.shape[-1]:], dc, dw + xh.T @ dz, db + dz.sum(0), dembed))
+            dxs.append(de)
         return tuple(new), tuple(dxs)
 
-    init = tuple((dh, jnp.zeros_like(dh), jnp.zeros_like(w), jnp.zeros_like(b)) for dh, w, b in zip(dh_last, ws, bs))
-    final, dxss = jax.lax.scan(step, init, (xss, states), reverse=True, unroll=BWD_UNROLL)
-    return (tuple((dxs, dw[:xs.shape[-1]], dw[xs.shape[-1]:], db)
-                  for (_, _, dw, db), dxs, xs in zip(final, dxss, xss)),)
+    init = tuple((dh, jnp.zeros_like(dh), jnp.zeros_like(w), jnp.zeros_like(g[4]), jax.tree.map(jnp.zeros_like, g[1]))
+                 for dh, w, g in zip(dh_last, ws, groups))
+    final, dxss = jax.lax.scan(step, init, (tuple(g[0] for g in groups), states), reverse=True, unroll=BWD_UNROLL)
+    grads = []
+    for (_, _, dw, db, dembed), dxs, g in zip(final, dxss, groups):
+        f = g[2].shape[0]
+        grads.append((dxs, dembed, dw[:f], dw[f:], db))
+    return (tuple(grads),)
 
 
 lstm_final_groups.defvjp(functools.partial(_final_fwd, grad=True), _final_bwd)
@@ -156,8 +188,9 @@ def lstm_final_reference(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
 
 
 def lstm_final_groups_reference(groups):
-    """`lstm_final_groups` as one plain scan per group, differentiated by JAX."""
-    return tuple(lstm_final_reference(*g) for g in groups)
+    """`lstm_final_groups` as one plain scan per group after its embedding, differentiated by JAX."""
+    return tuple(lstm_final_reference(xs if embed is None else leaky_relu(xs @ embed[0] + embed[1]), wx, wh, b)
+                 for xs, embed, wx, wh, b in groups)
 
 
 # -- decoder: one input repeated, every state -------------------------------------------------
