@@ -30,6 +30,13 @@ conditions, both eager and under torch.compile (--no-torch-compile: eager only),
 the ratios to each (speedup_vs_torch, speedup_vs_torch_compile); and, for --compare-train's
 models (cs_lstm), their training on 1 and --devices devices against the reference's same model
 (train_vs_torch).
+
+The training figures come from resident processes, one for each of this project's device
+counts and each form of the reference, timed in --rounds rounds of one window (--steps steps)
+each in turn, the order reversed every round: a figure is its median over the rounds, a
+training ratio the median of the rounds' own ratios (train_rounds has every round). The
+machine's speed moves by up to half within minutes; a ratio of two figures taken minutes
+apart, each in a process of its own, moved with it (1.66 to 2.24 in one run).
 """
 
 import argparse
@@ -84,25 +91,46 @@ def synthetic_batch(batch: int, nbrs: int, seed: int = 0):
                  np.tile(((np.arange(10) - 4.5) * 12.0).astype(np.float32), (batch, 1)))
 
 
-def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[float, float]:
-    """(training samples/s, seconds of the first step: tracing and compiling it)."""
+def train_setup(model_name: str, batch: int, nbrs: int, devices: int = 1):
+    """(train step, state, batch placed) of the default recipe (its schedule and parameter
+    average): on one device, or with each batch split across `devices` CPU devices (one
+    sub-batch of batch / devices scenes each, as `train_ngsim --devices` packs them)."""
     import jax
 
     from gisnet_jax.config import TrainConfig
     from gisnet_jax.models.factory import create_model, model_config
     from gisnet_jax.training import init_state, make_optimizer, make_train_step
 
-    b = synthetic_batch(batch, nbrs)
-    model = create_model(model_config(model_name))
-    cfg = TrainConfig()  # the default recipe: its schedule and parameter average
+    mcfg = model_config(model_name)
+    cfg = TrainConfig()
     tx = make_optimizer(cfg, cfg.max_steps)
-    state = init_state(model, tx, b, 0, cfg.ema)
-    step = make_train_step(model, tx, cfg.ema)
-    return _time_steps(step, state, jax.device_put(b), batch, steps)
+    if devices == 1:
+        b = synthetic_batch(batch, nbrs)
+        model = create_model(mcfg)
+        return make_train_step(model, tx, cfg.ema), init_state(model, tx, b, 0, cfg.ema), jax.device_put(b)
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    from gisnet_jax.training.sharding import AXIS, make_mesh, replicate
+
+    mesh = make_mesh()
+    parts = [synthetic_batch(batch // devices, nbrs, seed=i) for i in range(devices)]
+    b = jax.device_put(jax.tree.map(lambda *x: np.stack(x), *parts), NamedSharding(mesh, P(AXIS)))
+    state = replicate(init_state(create_model(mcfg), tx, parts[0], 0, cfg.ema), mesh)
+    return make_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh=mesh), state, b
 
 
-def _time_steps(step, state, b, batch: int, steps: int) -> tuple[float, float]:
-    """(samples/s over `steps` steps after 5 untimed ones, seconds of the first step)."""
+def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[float, float]:
+    """(training samples/s, seconds of the first step: tracing and compiling it)."""
+    return _time_steps(*train_setup(model_name, batch, nbrs), batch, steps)
+
+
+def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devices: int) -> float:
+    """Training samples/s with each batch split across `devices` CPU devices."""
+    return _time_steps(*train_setup(model_name, batch, nbrs, devices), batch, steps)[0]
+
+
+def _warm(step, state, b):
+    """(state, seconds of the first step) after 5 untimed steps."""
     import jax
 
     t = time.perf_counter()
@@ -112,33 +140,157 @@ def _time_steps(step, state, b, batch: int, steps: int) -> tuple[float, float]:
     for _ in range(4):
         state, m = step(state, b)
     jax.block_until_ready(m)
+    return state, first_s
+
+
+def _window(step, state, b, steps: int):
+    """(state, seconds of `steps` steps)."""
+    import jax
+
     t = time.perf_counter()
     for _ in range(steps):
         state, m = step(state, b)
     jax.block_until_ready(m)
-    return steps * batch / (time.perf_counter() - t), first_s
+    return state, time.perf_counter() - t
 
 
-def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devices: int) -> float:
-    """Training samples/s with each batch split across `devices` CPU devices (one sub-batch
-    of batch / devices scenes each, as `train_ngsim --devices` packs them)."""
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec as P
+def _time_steps(step, state, b, batch: int, steps: int) -> tuple[float, float]:
+    """(samples/s over `steps` steps after 5 untimed ones, seconds of the first step)."""
+    state, first_s = _warm(step, state, b)
+    return steps * batch / _window(step, state, b, steps)[1], first_s
 
-    from gisnet_jax.config import TrainConfig
-    from gisnet_jax.models.factory import create_model, model_config
-    from gisnet_jax.training import init_state, make_optimizer, make_train_step
-    from gisnet_jax.training.sharding import AXIS, make_mesh, replicate
 
-    mesh = make_mesh()
-    parts = [synthetic_batch(batch // devices, nbrs, seed=i) for i in range(devices)]
-    b = jax.device_put(jax.tree.map(lambda *x: np.stack(x), *parts), NamedSharding(mesh, P(AXIS)))
-    mcfg = model_config(model_name)
-    cfg = TrainConfig()
-    tx = make_optimizer(cfg, cfg.max_steps)
-    state = replicate(init_state(create_model(mcfg), tx, parts[0], 0, cfg.ema), mesh)
-    step = make_train_step(create_model(mcfg, AXIS), tx, cfg.ema, mesh=mesh)
-    return _time_steps(step, state, b, batch, steps)[0]
+def serve_train(model_name: str, batch: int, nbrs: int, devices: int) -> None:
+    """A resident timing process of `paired_train`: after 5 untimed steps it prints {"ready":
+    seconds of the first step}, then answers each line n of stdin with the samples/s of n
+    train steps, and at the end of its input prints {"peak_mb": ...}."""
+    step, state, b = train_setup(model_name, batch, nbrs, devices)
+    state, first_s = _warm(step, state, b)
+    print(json.dumps({"ready": first_s}), flush=True)
+    for line in sys.stdin:
+        state, seconds = _window(step, state, b, int(line))
+        print(json.dumps(int(line) * batch / seconds), flush=True)
+    print(json.dumps({"peak_mb": peak_mb()}), flush=True)
+
+
+# The PyTorch reference's training step (torch_reference.py's main: Adam, the MSE, gradient
+# clipping at 10 in the timed steps) as a resident timing process that answers as
+# `serve_train` does, run by the reference's interpreter with [path, model, batch, nbrs, compile].
+SERVE_REFERENCE = """
+import importlib.util, json, sys, time
+import torch, torch.nn as nn
+path, model, batch, nbrs, compiled = json.loads(sys.argv[1])
+spec = importlib.util.spec_from_file_location("torch_reference", path)
+ref = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(ref)
+torch.manual_seed(0)
+g = torch.Generator().manual_seed(0)
+m = ref.CSLSTM(gcn=model == "gisnet")
+opt = torch.optim.Adam(m.parameters(), lr=1e-3)
+if compiled:
+    m = torch.compile(m)
+hist, nb, mask, scene, fut = ref.make_batch(batch, nbrs, g)
+def step(clip):
+    opt.zero_grad(); loss = ((m(hist, nb, mask, scene) - fut) ** 2).mean(); loss.backward()
+    if clip:
+        nn.utils.clip_grad_norm_(m.parameters(), 10)
+    opt.step()
+t = time.perf_counter()
+step(False)
+first = time.perf_counter() - t
+for _ in range(4):
+    step(False)
+print(json.dumps({"ready": first}), flush=True)
+for line in sys.stdin:
+    t = time.perf_counter()
+    for _ in range(int(line)):
+        step(True)
+    print(json.dumps(int(line) * batch / (time.perf_counter() - t)), flush=True)
+print(json.dumps({"peak_mb": 0}), flush=True)
+"""
+
+
+class Resident:
+    """A timing process that stays up between its windows (`serve_train`, SERVE_REFERENCE):
+    one JSON value a line on its stdout."""
+
+    def __init__(self, name: str, argv: list[str]):
+        self.name = name
+        self.p = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True, cwd=ROOT)
+
+    def read(self):
+        for line in self.p.stdout:
+            try:
+                return json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a library's own line
+        self.p.kill()
+        last = (self.p.stderr.read().strip().splitlines() or ["no output"])[-1]
+        raise GisnetError(f"{self.name} stopped (exit status {self.p.wait()}): {last}")
+
+    def window(self, steps: int) -> float:
+        self.p.stdin.write(f"{steps}\n")
+        self.p.stdin.flush()
+        return self.read()
+
+    def close(self) -> dict:
+        try:
+            self.p.stdin.close()
+            return self.read()
+        except (GisnetError, OSError):
+            return {}
+        finally:
+            self.p.kill()
+            self.p.wait()
+
+
+def paired_train(a, model: str, say) -> tuple[list, list, float, float]:
+    """Training samples/s of this project (1 and --devices devices) and of the reference (eager
+    and torch.compile'd), each in a resident process, timed in --rounds rounds of one window
+    each (--steps steps) in turn, so that each round's figures are seconds apart; the order
+    reverses every round. ([{"N": samples/s} a round], [{"" or "_compile": samples/s} a
+    round], the first step's seconds on one device, the largest peak memory in MB)."""
+    ours, refs, first = {}, {}, {}
+    for n in (1, a.devices) if a.devices > 1 else (1,):  # one at a time: each first step has the machine
+        ours[str(n)] = Resident(f"the benchmark's train step on {n} device(s)", [
+            sys.executable, "-c", "import json,sys,jax;"
+            f"jax.config.update('jax_num_cpu_devices',{n});"
+            "from gisnet_jax.memory import keep_freed_memory;keep_freed_memory();"
+            "import experiments.bench as b;b.serve_train(*json.loads(sys.argv[1]))",
+            json.dumps([model, a.batch, a.nbrs, n])])
+        first[str(n)] = ours[str(n)].read()["ready"]
+    for compiled in ((False,) if a.no_torch_compile else (False, True)) if a.torch_python and REFERENCE.exists() else ():
+        which = f"the reference{' ' + model if model != a.model else ''}{' (compiled)' if compiled else ''}"
+        try:
+            r = Resident(which, [a.torch_python, "-c", SERVE_REFERENCE,
+                                 json.dumps([str(REFERENCE), model, a.batch, a.nbrs, compiled])])
+            r.read()
+            refs["_compile" if compiled else ""] = r
+        except OSError as e:
+            say(f"{which} skipped in the paired rounds: {a.torch_python} could not run it ({e})")
+        except GisnetError as e:
+            say(f"{e} (skipped in the paired rounds)")
+    procs = [("ours", k, r) for k, r in ours.items()] + [("ref", k, r) for k, r in refs.items()]
+    rounds_ours, rounds_ref = [], []
+    try:
+        for i in range(max(a.rounds, 1)):
+            got = {"ours": {}, "ref": {}}
+            for side, k, r in procs if i % 2 == 0 else procs[::-1]:
+                try:
+                    got[side][k] = round(r.window(a.steps), 1)
+                except GisnetError as e:
+                    if side == "ours":
+                        raise
+                    say(f"{e} (skipped in the paired rounds)")  # and from the rounds before
+                    procs.remove((side, k, r))
+                    for done in rounds_ref:
+                        done.pop(k, None)
+            rounds_ours.append(dict(sorted(got["ours"].items(), key=lambda kv: int(kv[0]))))
+            rounds_ref.append(got["ref"])
+    finally:
+        peaks = [r.close().get("peak_mb", 0) for _, _, r in procs]
+    return rounds_ours, rounds_ref, first["1"], max(peaks)
 
 
 def bench_replay(batch: int, nbrs: int, repeats: int = 5) -> float:
@@ -325,12 +477,24 @@ def run_reference(a, compile: bool = False, model: str | None = None) -> dict | 
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def speedups(out: dict, ref: dict, devices: int) -> dict:
-    """This implementation's figures over the reference's (>1: faster here)."""
-    return {"train_samples_per_s": round(out["train_samples_per_s"] / ref["train_samples_per_s"], 2),
-            **({f"train_samples_per_s_{devices}_devices": round(
-                out["train_samples_per_s_devices"][str(devices)] / ref["train_samples_per_s"], 2)}
-               if devices > 1 else {}),
+def median_figures(rounds: list[dict]) -> dict:
+    """Each numeric figure's median over the rounds; the rest as the first round has it."""
+    return {k: round(float(np.median([r[k] for r in rounds])), 3)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) else v for k, v in rounds[0].items()}
+
+
+def train_ratios(ours: list[dict], ref: list[float]) -> dict:
+    """{"N": the median over rounds of N devices' samples/s over the reference's of the same
+    round}: each round's two figures seconds apart, so that a slow moment of the machine
+    slows both."""
+    return {n: round(float(np.median([o[n] / r for o, r in zip(ours, ref)])), 2) for n in ours[0]}
+
+
+def speedups(out: dict, ref: dict, train: dict, devices: int) -> dict:
+    """This implementation's figures over the reference's (>1: faster here): training from
+    `train` (`train_ratios`), inference against the reference's own run `ref`."""
+    return {"train_samples_per_s": train["1"],
+            **({f"train_samples_per_s_{devices}_devices": train[str(devices)]} if devices > 1 else {}),
             "infer_latency_ms_p50": round(ref["infer_latency_ms_p50"] / out["infer_latency_ms_p50"], 2),
             "infer_samples_per_s_b1024": round(out["infer_samples_per_s_b1024"] / ref["infer_samples_per_s_b1024"], 2)}
 
@@ -364,6 +528,9 @@ def main(argv=None):
                                                                    "torch.compile")
     p.add_argument("--devices", type=int, default=2, help="CPU devices for the data-parallel figure (default 2; "
                                                           "1 skips it)")
+    p.add_argument("--rounds", type=int, default=9, help="rounds of the training figures: in each, one window of "
+                                                         "--steps steps of every process in turn, this project's and "
+                                                         "the reference's (default 9; the figures are the medians)")
     a = p.parse_args(argv)
     import jax
 
@@ -384,15 +551,28 @@ def main(argv=None):
             if ref is not None:
                 yield "_compile" if compiled else "", ref
 
-    def on_devices(model):  # {"N": samples/s} with each batch split across --devices devices, or {} for one
-        if a.devices < 2:
-            return {}
-        return {str(a.devices): round(child(a.devices, "bench_train_devices", model, a.batch, a.nbrs, a.steps,
-                                            a.devices), 1)}
+    def train_rounds(model):  # paired_train's rounds, said round by round
+        ours, refs, first_s, peak = paired_train(a, model, print)
+        peaks.append(peak)
+        for i, (o, r) in enumerate(zip(ours, refs)):
+            print(f"train {model}, round {i + 1}: {' / '.join(f'{v:,.0f}' for v in o.values())} samples/s on "
+                  f"{' / '.join(o)} device(s)" + "".join(f"; reference{k.replace('_', ' ')} {v:,.0f}"
+                                                         for k, v in sorted(r.items())), flush=True)
+        return ours, refs, first_s
 
-    sps, compile_s = child(1, "bench_train", a.model, a.batch, a.nbrs, a.steps)
-    out["train_samples_per_s"], out["train_first_step_s"] = round(sps, 1), round(compile_s, 2)
-    print(f"train: {out['train_samples_per_s']} samples/s (first step, with its compile: {compile_s:.1f} s)",
+    def against(ours, refs, suffix, ref):  # (the reference's figures with its paired training, training ratios)
+        paired = [r[suffix] for r in refs if suffix in r]
+        if len(paired) != len(ours):  # it ran on its own but not resident: its one training figure
+            paired = [ref["train_samples_per_s"]] * len(ours)
+        return ({**ref, "train_samples_per_s": round(float(np.median(paired)), 1), "train_rounds": paired},
+                train_ratios(ours, paired))
+
+    ours_rounds, ref_rounds, first_s = train_rounds(a.model)
+    out["train_samples_per_s_devices"] = median_figures(ours_rounds)
+    out["train_samples_per_s"] = out["train_samples_per_s_devices"]["1"]
+    out["train_first_step_s"] = round(first_s, 2)
+    out["train_rounds"] = ours_rounds
+    print(f"train: {out['train_samples_per_s']} samples/s (first step, with its compile: {first_s:.1f} s)",
           flush=True)
     out["train_samples_per_s_models"] = {a.model: out["train_samples_per_s"]}
     for other in (m for m in a.also_train if m != a.model):
@@ -401,7 +581,6 @@ def main(argv=None):
     out["sim_vehicle_s_per_s"] = round(child(1, "bench_replay", 1024, a.nbrs))
     print(f"replay simulator: {out['sim_vehicle_s_per_s']:,} simulated vehicle-seconds per second (gail_gru driving "
           f"1,024 scenes, {a.nbrs} replayed neighbours each)", flush=True)
-    out["train_samples_per_s_devices"] = {"1": out["train_samples_per_s"], **on_devices(a.model)}
     if a.devices > 1:
         print(f"train on {a.devices} CPU devices: {out['train_samples_per_s_devices'][str(a.devices)]} samples/s",
               flush=True)
@@ -424,15 +603,15 @@ def main(argv=None):
         print("reference skipped: no --torch-python given (the python of a venv with torch runs "
               f"{REFERENCE.name} beside these figures)")
     for suffix, ref in references(a.model):
-        out[f"torch_reference{suffix}"] = ref
-        out[f"speedup_vs_torch{suffix}"] = speedups(out, ref, a.devices)
+        out[f"torch_reference{suffix}"], train = against(ours_rounds, ref_rounds, suffix, ref)
+        out[f"speedup_vs_torch{suffix}"] = speedups(out, ref, train, a.devices)
     for m in (m for m in a.compare_train if m != a.model) if a.torch_python else ():
-        sps_m = {"1": round(child(1, "bench_train", m, a.batch, a.nbrs, a.steps)[0], 1), **on_devices(m)}
-        print(f"train {m} on 1 / {a.devices} devices: {' / '.join(map(str, sps_m.values()))} samples/s", flush=True)
-        c = {"train_samples_per_s_devices": sps_m}
+        ours_m, refs_m, _ = train_rounds(m)
+        c = {"train_samples_per_s_devices": median_figures(ours_m), "train_rounds": ours_m}
         for suffix, ref in references(m):
+            ref, c[f"speedup_vs_torch{suffix}"] = against(ours_m, refs_m, suffix, ref)
             c[f"torch{suffix}_train_samples_per_s"] = ref["train_samples_per_s"]
-            c[f"speedup_vs_torch{suffix}"] = {n: round(v / ref["train_samples_per_s"], 2) for n, v in sps_m.items()}
+            c[f"torch{suffix}_train_rounds"] = ref["train_rounds"]
         out.setdefault("train_vs_torch", {})[m] = c
     print(json.dumps(out, indent=2))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)

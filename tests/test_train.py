@@ -500,11 +500,48 @@ def test_bench_runs_the_reference_eager_and_compiled_and_divides_by_each(tmp_pat
     a = argparse.Namespace(torch_python=str(fake), model="gisnet", batch=8, nbrs=2, steps=1)
     eager, compiled = run_reference(a), run_reference(a, compile=True)
     assert eager["train_samples_per_s"] == 800 and compiled["train_samples_per_s"] == 400
-    ours = {"train_samples_per_s": 1600.0, "train_samples_per_s_devices": {"1": 1600.0, "2": 2400.0},
-            "infer_latency_ms_p50": 0.5, "infer_samples_per_s_b1024": 3000.0}
-    assert speedups(ours, eager, 2) == {"train_samples_per_s": 2.0, "train_samples_per_s_2_devices": 3.0,
-                                        "infer_latency_ms_p50": 4.0, "infer_samples_per_s_b1024": 3.0}
-    assert speedups(ours, compiled, 1)["train_samples_per_s"] == 4.0
+    ours = {"infer_latency_ms_p50": 0.5, "infer_samples_per_s_b1024": 3000.0}
+    assert speedups(ours, eager, {"1": 2.0, "2": 3.0}, 2) == {
+        "train_samples_per_s": 2.0, "train_samples_per_s_2_devices": 3.0, "infer_latency_ms_p50": 4.0,
+        "infer_samples_per_s_b1024": 3.0}
+    assert speedups(ours, compiled, {"1": 4.0}, 1)["train_samples_per_s"] == 4.0
+
+
+def test_bench_training_ratios_pair_each_round_with_its_own_reference():
+    """Each round's ratio is taken within the round (both sides seconds apart), the ratio is
+    their median: a round in a slow moment of the machine slows both of its sides alike."""
+    from experiments.bench import median_figures, train_ratios
+
+    ours = [{"1": 1000.0, "2": 1200.0}, {"1": 2000.0, "2": 2600.0}, {"1": 1500.0, "2": 1650.0}]
+    ref = [500.0, 1000.0, 1000.0]
+    assert train_ratios(ours, ref) == {"1": 2.0, "2": 2.4}  # ratios 2, 2, 1.5 and 2.4, 2.6, 1.65
+    assert median_figures(ours) == {"1": 1500.0, "2": 1650.0}  # each figure's own median
+    assert median_figures([{"a": 1, "impl": "x"}, {"a": 3, "impl": "y"}, {"a": 2, "impl": "z"}]) == {"a": 2,
+                                                                                                   "impl": "x"}
+
+
+@pytest.mark.slow
+@needs_reference
+def test_bench_times_both_sides_in_turns_from_resident_processes(tmp_path):
+    """paired_train keeps one process per side up and times one window of each per round;
+    a reference that stops is skipped with one line, the rest still timed."""
+    import argparse
+
+    from experiments.bench import paired_train
+
+    fake = tmp_path / "python"  # a torch venv's python serving the reference: eager 800, compiled it stops
+    fake.write_text(f"#!{sys.executable}\nimport json, sys\ncompiled = json.loads(sys.argv[3])[4]\n"
+                    "print('a library line', flush=True)\n"
+                    "sys.exit(1) if compiled else print(json.dumps({'ready': 0.1}), flush=True)\n"
+                    "for line in sys.stdin:\n    print(800.0, flush=True)\n")
+    fake.chmod(0o755)
+    said = []
+    a = argparse.Namespace(torch_python=str(fake), model="gisnet", batch=8, nbrs=2, steps=2, rounds=3, devices=1,
+                           no_torch_compile=False)
+    ours, refs, first_s, peak = paired_train(a, "gisnet", said.append)
+    assert len(ours) == 3 and all(set(o) == {"1"} and o["1"] > 0 for o in ours)
+    assert refs == [{"": 800.0}] * 3 and first_s > 0 and peak > 0
+    assert len(said) == 1 and "the reference (compiled) stopped" in said[0], said
 
 
 @pytest.mark.slow
