@@ -8,8 +8,8 @@ import pytest
 # Tests compile many shapes: partly unrolled scans compile faster and compute the same
 # (tests/test_models.py checks that full unrolling gives the same outputs).
 os.environ.setdefault("GISNET_LSTM_UNROLL", "1")
-# and the backward loops one step per iteration (training's default: two): the train step's
-# compile took 4.5-5.0 against 5.5-6.2 s (gisnet, batch 16, empty cache), its steps as fast
+# and the backward loops one step per iteration, as training's default now is (it was two):
+# the train step's compile took 4.5-5.0 against 5.5-6.2 s (gisnet, batch 16, empty cache)
 os.environ.setdefault("GISNET_LSTM_BWD_UNROLL", "1")
 # Many tests, and the scripts they start, compile the same small models: XLA's persistent
 # compilation cache shares those compilations across tests, processes and runs. Entries are

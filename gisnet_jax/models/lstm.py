@@ -45,8 +45,10 @@ UNROLL = _unroll_setting()
 # and parameters bit for bit the same; 2026-12-23, docs/history.md). Inference and evaluation
 # keep UNROLL: a batch of 1,024 ran 5-12% slower with four.
 TRAIN_UNROLL = int(os.environ.get("GISNET_LSTM_TRAIN_UNROLL", "1"))
-# backward passes: two steps per loop iteration measured fastest (of 1, 2, 4 and full)
-BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "2"))
+# backward passes: one step per loop iteration, fastest since the encoders' groups and their
+# embedding share the loop (calls interleaved in one process, 2026-12-24: gisnet on 2 devices
+# 3,844 against 3,696 samples/s with two steps and 3,431 with four; docs/history.md)
+BWD_UNROLL = int(os.environ.get("GISNET_LSTM_BWD_UNROLL", "1"))
 
 
 def _unroll(grad: bool):
