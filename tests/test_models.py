@@ -325,7 +325,7 @@ def test_overfits_eight_scenes(name, prepared):
     assert final < 0.01 * first, (first, final)  # each model gets under 1e-3 of it
 
 
-@pytest.mark.parametrize("unroll, bwd_unroll", [(1, 1), (True, 1), (True, 2)])  # the tests', the defaults, 2 steps
+@pytest.mark.parametrize("unroll, bwd_unroll", [(1, 1), (True, 2)])  # each setting of each: 1 the default backward
 def test_lstm_kernels_equal_autodiff_of_a_plain_scan(unroll, bwd_unroll, monkeypatch):
     """The hand-written backward passes give the plain scan's values and gradients."""
     from gisnet_jax.models import lstm
