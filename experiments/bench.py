@@ -124,11 +124,6 @@ def bench_train(model_name: str, batch: int, nbrs: int, steps: int) -> tuple[flo
     return _time_steps(*train_setup(model_name, batch, nbrs), batch, steps)
 
 
-def bench_train_devices(model_name: str, batch: int, nbrs: int, steps: int, devices: int) -> float:
-    """Training samples/s with each batch split across `devices` CPU devices."""
-    return _time_steps(*train_setup(model_name, batch, nbrs, devices), batch, steps)[0]
-
-
 def _warm(step, state, b):
     """(state, seconds of the first step) after 5 untimed steps."""
     import jax
@@ -562,8 +557,8 @@ def main(argv=None):
 
     def against(ours, refs, suffix, ref):  # (the reference's figures with its paired training, training ratios)
         paired = [r[suffix] for r in refs if suffix in r]
-        if len(paired) != len(ours):  # it ran on its own but not resident: its one training figure
-            paired = [ref["train_samples_per_s"]] * len(ours)
+        if len(paired) != len(ours):  # it ran on its own but not resident: its own run's one training figure
+            return ref, train_ratios(ours, [ref["train_samples_per_s"]] * len(ours))
         return ({**ref, "train_samples_per_s": round(float(np.median(paired)), 1), "train_rounds": paired},
                 train_ratios(ours, paired))
 
@@ -611,7 +606,8 @@ def main(argv=None):
         for suffix, ref in references(m):
             ref, c[f"speedup_vs_torch{suffix}"] = against(ours_m, refs_m, suffix, ref)
             c[f"torch{suffix}_train_samples_per_s"] = ref["train_samples_per_s"]
-            c[f"torch{suffix}_train_rounds"] = ref["train_rounds"]
+            if "train_rounds" in ref:
+                c[f"torch{suffix}_train_rounds"] = ref["train_rounds"]
         out.setdefault("train_vs_torch", {})[m] = c
     print(json.dumps(out, indent=2))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
