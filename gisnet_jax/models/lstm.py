@@ -95,9 +95,12 @@ def lstm_step(carry, gx_t, wh):
 
 # -- encoder: raw inputs, final state ---------------------------------------------------------
 
+LEAKY_SLOPE = 0.1
+
+
 def leaky_relu(x: Array) -> Array:
-    """The models' LeakyReLU (slope 0.1), also the encoders' embedding inside the recurrence."""
-    return jnp.where(x >= 0, x, 0.1 * x)
+    """The models' LeakyReLU, also the encoders' embedding inside the recurrence."""
+    return jnp.where(x >= 0, x, LEAKY_SLOPE * x)
 
 
 def lstm_final(xs: Array, wx: Array, wh: Array, b: Array) -> Array:
@@ -162,7 +165,7 @@ def _final_bwd(saved, dh_last):
             dxh = dz @ w.T
             de = dxh[:, :e.shape[-1]]
             if embed is not None:  # through the LeakyReLU and the embedding's affine map
-                de = jnp.where(pre >= 0, de, 0.1 * de)
+                de = jnp.where(pre >= 0, de, LEAKY_SLOPE * de)  # leaky_relu's derivative
                 dembed = (dembed[0] + x.T @ de, dembed[1] + de.sum(0))
                 de = de @ embed[0].T
             new.append((dxh[:, e.shape[-1]:], dc, dw + xh.T @ dz, db + dz.sum(0), dembed))
