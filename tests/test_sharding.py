@@ -70,6 +70,31 @@ def test_sharded_step_equals_the_single_device_step(prepared, shards, variant):
         _close(a, b, rtol=1e-4)
 
 
+@needs_two
+def test_psum_as_one_sums_every_leaf_in_one_rendezvous():
+    """The step's psums as one flat buffer: each leaf (any shape, float or int) the sum of the
+    devices' leaves, and the compiled program a single all-reduce of a single operand (a
+    tuple all-reduce costs a rendezvous per leaf on CPU devices)."""
+    from jax.sharding import PartitionSpec as P
+
+    from gisnet_jax.models.layers import psum_as_one
+
+    mesh = make_mesh()
+    rng = np.random.default_rng(0)
+    tree = {"w": rng.normal(size=(2, 3, 4)).astype(np.float32), "b": rng.normal(size=(2, 5)).astype(np.float32),
+            "n": np.array([[3], [4]], np.int32), "s": rng.normal(size=(2, 1)).astype(np.float32)}
+    f = jax.jit(jax.shard_map(lambda t: psum_as_one(jax.tree.map(lambda x: x[0], t), AXIS), mesh=mesh,
+                              in_specs=P(AXIS), out_specs=P(), check_vma=False))
+    out = f(tree)
+    for k, x in tree.items():
+        assert out[k].dtype == x.dtype and out[k].shape == x.shape[1:], k
+        np.testing.assert_allclose(np.asarray(out[k]), x.sum(0), rtol=1e-6, err_msg=k)
+    hlo = f.lower(tree).compile().as_text()
+    reduces = [line for line in hlo.splitlines() if " all-reduce(" in line]
+    assert len(reduces) == 1 and reduces[0].split(" all-reduce(")[1].split(")")[0].count("%") == 1, reduces
+    assert psum_as_one(tree, None) is tree
+
+
 @pytest.mark.slow
 def test_two_processes_equal_one_device(synth_dir, tmp_path):
     """Two processes on 127.0.0.1 (gloo, one CPU device each) against one device on the same

@@ -17,6 +17,7 @@ import optax
 from gisnet_jax.data.protocol import T_FUT
 from gisnet_jax.evaluate import FT_TO_M, gaussian_terms
 from gisnet_jax.models.gisnet import maneuver_classes
+from gisnet_jax.models.layers import psum_as_one
 from gisnet_jax.config import TrainConfig
 
 __all__ = ["TrainState", "init_state", "start_from", "eval_variables", "masked_mse", "step_weights", "weighted_nll",
@@ -166,8 +167,9 @@ def _sharded_train_step(model, tx, ema: float, mesh, nll_from: int | None, weigh
         batch = jax.tree.map(lambda x: x[0], batch)
         (_, sums), grads = _loss_and_grads(model, state, rng, batch, nll_from, weights, maneuver_weight, nll_beta,
                                            axis=AXIS)
-        sums = {k: (v if k == "batch_stats" else jax.lax.psum(v, AXIS)) for k, v in sums.items()}
-        return sums, jax.tree.map(lambda g: jax.lax.psum(g, AXIS) / grad_count(sums), grads)
+        stats = sums.pop("batch_stats")
+        sums, grads = psum_as_one((sums, grads), AXIS)
+        return {**sums, "batch_stats": stats}, jax.tree.map(lambda g: g / grad_count(sums), grads)
 
     # check_vma=False: gradients of the replicated parameters are not summed implicitly; the
     # explicit psum above is the only reduction (see docs: a doubled gradient otherwise)
