@@ -27,7 +27,9 @@ def psum_as_one(tree, axis_name: str | None):
     on a 2-core host), and XLA's combiner only gathers the psums of a step into one
     all-reduce of many leaves: gisnet's gradients and loss sums, 27 leaves, took 1.2 ms a
     step that way (of 29). Concatenated they take one rendezvous. The sums are the same
-    element by element, so the step is bit for bit what it was."""
+    element by element, so the step is bit for bit what it was. The buffer has the leaves'
+    promoted dtype (float32 for float32 and int32 leaves: integers are exact below 2**24),
+    and each leaf is cast back to its own."""
     if axis_name is None:
         return tree
     leaves, treedef = jax.tree.flatten(tree)
